@@ -1,0 +1,10 @@
+# rsl_rl-style PPO for the low-level controller: 24 steps per env, KL-adaptive learning rate.
+defaults:
+  - ppo
+  - _self_
+steps_per_env: 24
+lr: 1.0e-3
+kl_adaptive: true
+entropy_coeff: 0.005
+max_iterations: 1500
+save_every: 50

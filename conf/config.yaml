@@ -1,0 +1,28 @@
+# siglona: `python train.py +experiment=siglona` (see conf/experiment/), or
+# `python train.py task=locomotion` to train the low-level controller.
+defaults:
+  - env: go2
+  - robot: go2
+  - policy: siglona
+  - perception: sim50
+  - algo: ppo
+  - logger: default
+  # last, so that a task can select its own policy / algo defaults (task/locomotion does)
+  - task: siglona
+  - _self_
+
+seed: 0
+device: cuda
+# name of the run directory and of the wandb run
+run_name: ${task.name}
+# a checkpoint to continue from (train.py resume=outputs/.../checkpoint.pt)
+resume: null
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${run_name}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${run_name}_seed${seed}
+  job:
+    chdir: false

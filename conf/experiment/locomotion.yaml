@@ -1,0 +1,5 @@
+# @package _global_
+# The low-level controller (same as `task=locomotion`).
+defaults:
+  - override /task: locomotion
+run_name: locomotion

@@ -1,0 +1,5 @@
+# Deployment-like: 5 Hz detections with 200 ms latency fused by the ego-centric KF (KFUpsample).
+defaults:
+  - sim50
+  - _self_
+mode: kf5hz

@@ -1,0 +1,73 @@
+"""Turning Hydra / OmegaConf sections into the dataclasses of siglona, strictly.
+
+Every key of a config section must name a field of the dataclass it fills: an unknown key is one
+clear error that names its full path (``task.commands.vx_range``), never silently ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from typing import Any
+
+try:
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+except ImportError:  # pragma: no cover
+    DictConfig = ListConfig = OmegaConf = None
+
+
+class ConfigError(ValueError):
+    """A config value or key that siglona cannot use."""
+
+
+def to_container(cfg: Any) -> Any:
+    """Plain Python containers from an OmegaConf node (resolved), or the value itself."""
+    if OmegaConf is not None and isinstance(cfg, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return cfg
+
+
+def from_dict(cls, data: Mapping | None, path: str = ""):
+    """Instantiate dataclass ``cls`` from ``data``, recursing into dataclass-typed fields.
+
+    Raises:
+        ConfigError: on a key that is not a field of ``cls`` (its path is in the message), or when
+            the dataclass' own validation rejects a value.
+    """
+    data = to_container(data) or {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ConfigError(
+            f"unknown key(s) {', '.join(where + k for k in unknown)}; "
+            f"{path or cls.__name__} accepts: {', '.join(sorted(fields))}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        sub = f"{path}.{name}" if path else name
+        ftype = hints.get(name)
+        if dataclasses.is_dataclass(ftype) and isinstance(value, Mapping):
+            kwargs[name] = from_dict(ftype, value, sub)
+        elif isinstance(value, list) and typing.get_origin(ftype) is tuple:
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (ValueError, KeyError, TypeError) as err:
+        if isinstance(err, ConfigError):
+            raise
+        raise ConfigError(f"{path or cls.__name__}: {err}") from err
+
+
+def check_positive(section: Mapping, keys: typing.Iterable[str], path: str):
+    """Raise ConfigError unless every key of ``section`` in ``keys`` is a positive number."""
+    for key in keys:
+        value = section.get(key)
+        if value is None or not isinstance(value, (int, float)) or value <= 0:
+            raise ConfigError(f"{path}.{key} must be a positive number, got {value!r}")

@@ -1,0 +1,325 @@
+"""The simulated Go2: state read-outs, joint-target control, resets and domain randomisation.
+
+:class:`Go2` wraps a :class:`~siglona.envs.sim.WarpSim` of the model from
+:mod:`siglona.envs.robot` and is shared by the locomotion task (which trains the low-level
+controller) and the loco-manipulation task (which drives the robot through that controller).
+Everything is batched over worlds and stays on the sim's device.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import torch
+
+from .robot import CALF_BODIES, FOOT_GEOMS, JOINT_NAMES, THIGH_BODIES, RobotConfig, build_go2_model
+from .rotations import quat_from_euler_zyx, quat_rotate, quat_rotate_inverse
+from .sim import SimConfig, WarpSim
+
+
+@dataclass
+class RandomizationConfig:
+    """Per-episode domain randomisation (uniform ranges; ``enabled=False`` turns all off)."""
+
+    enabled: bool = True
+    friction: tuple[float, float] = (0.3, 2.0)
+    restitution: tuple[float, float] = (0.0, 0.5)
+    added_mass: tuple[float, float] = (-1.0, 2.0)
+    com_shift: tuple[float, float] = (-0.03, 0.03)
+
+    def __post_init__(self):
+        for name in ("friction", "restitution", "added_mass", "com_shift"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"randomization.{name}: low {lo} > high {hi}")
+        if self.friction[0] <= 0:
+            raise ValueError(f"randomization.friction must be positive, got {self.friction}")
+        if not (0.0 <= self.restitution[0] and self.restitution[1] < 1.0):
+            raise ValueError(f"randomization.restitution must lie in [0, 1), got {self.restitution}")
+
+
+@dataclass
+class InitConfig:
+    """Initial state of an episode."""
+
+    joint_scale: tuple[float, float] = (0.8, 1.2)  # multiplies the default joint positions
+    xy_range: float = 0.0
+    random_yaw: bool = True
+    lin_vel: float = 0.2  # |v| of the initial base velocity components, m/s
+    ang_vel: float = 0.2
+
+
+def restitution_to_damping_ratio(e: torch.Tensor) -> torch.Tensor:
+    """Damping ratio of MuJoCo's contact spring-damper that bounces with restitution ``e``.
+
+    For a linear spring-damper, e = exp(-zeta pi / sqrt(1 - zeta^2)), so
+    zeta = -ln e / sqrt(pi^2 + ln^2 e); e = 0 maps to critical damping (zeta = 1).
+    """
+    log_e = torch.log(e.clamp_min(1e-6))
+    return (-log_e / torch.sqrt(torch.pi**2 + log_e**2)).clamp(max=1.0)
+
+
+class Go2:
+    """Batched Go2 on MuJoCo Warp.
+
+    Args:
+        robot: model options (gripper, camera, PD gains, default pose).
+        sim: sizes and device of the simulation.
+        randomization: per-episode physics randomisation.
+        init: initial-state distribution.
+        action_scale: joint target = default + action_scale * action.
+    """
+
+    def __init__(self, robot: RobotConfig, sim: SimConfig, randomization: RandomizationConfig,
+                 init: InitConfig | None = None, action_scale: float = 0.25):
+        self.robot_cfg = robot
+        self.rand_cfg = randomization
+        self.init_cfg = init or InitConfig()
+        self.action_scale = float(action_scale)
+        mjm = build_go2_model(robot)
+        self.mjm = mjm
+        self.sim = WarpSim(mjm, sim)
+        self.device = self.sim.device
+        self.num_envs = self.sim.nworld
+        self.dt = self.sim.dt
+        dev = self.device
+
+        def ids(kind, names):
+            out = [mujoco.mj_name2id(mjm, kind, n) for n in names]
+            if min(out) < 0:
+                raise KeyError(f"model lacks one of {names}")
+            return torch.tensor(out, device=dev)
+
+        self.joint_qpos_adr = ids(mujoco.mjtObj.mjOBJ_JOINT, JOINT_NAMES)
+        self.joint_qpos_adr = torch.as_tensor(mjm.jnt_qposadr, device=dev)[self.joint_qpos_adr]
+        self.foot_geoms = ids(mujoco.mjtObj.mjOBJ_GEOM, FOOT_GEOMS)
+        base_body = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_BODY, "base")
+        self.base_body = base_body
+        geom_body = torch.as_tensor(mjm.geom_bodyid, device=dev)
+        collides = torch.as_tensor(mjm.geom_conaffinity, device=dev) > 0
+        self.base_geoms = torch.nonzero((geom_body == base_body) & collides).flatten()
+        leg_bodies = ids(mujoco.mjtObj.mjOBJ_BODY, THIGH_BODIES + CALF_BODIES)
+        is_leg = (geom_body.unsqueeze(-1) == leg_bodies).any(-1) & collides
+        is_leg[self.foot_geoms] = False
+        self.leg_geoms = torch.nonzero(is_leg).flatten()
+        self.floor_geom = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        self.gripper_site = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, "gripper_center")
+
+        self.default_joint_pos = torch.tensor(robot.default_joint_pos, device=dev, dtype=torch.float32)
+        lo = torch.as_tensor(mjm.jnt_range[1:, 0], device=dev, dtype=torch.float32)
+        hi = torch.as_tensor(mjm.jnt_range[1:, 1], device=dev, dtype=torch.float32)
+        self.joint_limits = torch.stack([lo, hi], -1)
+        self.torque_limit = torch.as_tensor(mjm.actuator_forcerange[:, 1], device=dev, dtype=torch.float32)
+        self.gripper_center_b = torch.tensor(robot.gripper_center, device=dev, dtype=torch.float32)
+        self.gravity_w = torch.tensor([0.0, 0.0, -1.0], device=dev)
+        self.added_mass = torch.zeros(self.num_envs, device=dev)
+        self.friction = torch.ones(self.num_envs, device=dev)
+        self.num_diverged = torch.zeros((), device=dev, dtype=torch.long)
+
+    # -- state read-outs (all [N, ...], computed from the torch views) -------------------------
+    @property
+    def base_pos(self) -> torch.Tensor:
+        return self.sim.qpos[:, 0:3]
+
+    @property
+    def base_quat(self) -> torch.Tensor:
+        return self.sim.qpos[:, 3:7]
+
+    @property
+    def lin_vel_w(self) -> torch.Tensor:
+        return self.sim.qvel[:, 0:3]
+
+    @property
+    def ang_vel_b(self) -> torch.Tensor:
+        return self.sim.qvel[:, 3:6]
+
+    @property
+    def lin_vel_b(self) -> torch.Tensor:
+        return quat_rotate_inverse(self.base_quat, self.lin_vel_w)
+
+    @property
+    def ang_vel_w(self) -> torch.Tensor:
+        return quat_rotate(self.base_quat, self.ang_vel_b)
+
+    @property
+    def projected_gravity(self) -> torch.Tensor:
+        return quat_rotate_inverse(self.base_quat, self.gravity_w.expand(self.num_envs, 3))
+
+    @property
+    def joint_pos(self) -> torch.Tensor:
+        return self.sim.qpos[:, 7:19]
+
+    @property
+    def joint_vel(self) -> torch.Tensor:
+        return self.sim.qvel[:, 6:18]
+
+    @property
+    def joint_acc(self) -> torch.Tensor:
+        return self.sim.qacc[:, 6:18]
+
+    @property
+    def torques(self) -> torch.Tensor:
+        return self.sim.actuator_force
+
+    def heading_velocity(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Base linear velocity in the yaw-aligned frame (xy) and the world yaw rate."""
+        q = self.base_quat
+        w, x, y, z = q.unbind(-1)
+        yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        v = self.lin_vel_w
+        vx = c * v[:, 0] + s * v[:, 1]
+        vy = -s * v[:, 0] + c * v[:, 1]
+        return torch.stack([vx, vy], -1), self.ang_vel_w[:, 2]
+
+    def base_pitch(self) -> torch.Tensor:
+        """Body pitch (positive nose down), from the projected gravity: g_b.x = sin(pitch)."""
+        return torch.asin(self.projected_gravity[:, 0].clamp(-1.0, 1.0))
+
+    def gripper_pos_w(self) -> torch.Tensor:
+        return self.base_pos + quat_rotate(self.base_quat, self.gripper_center_b.expand(self.num_envs, 3))
+
+    def contacts(self) -> dict[str, torch.Tensor]:
+        """Contact flags of the feet [N, 4], base [N], and thighs / calves (count [N])."""
+        geoms = torch.cat([self.foot_geoms, self.base_geoms, self.leg_geoms])
+        flags = self.sim.geom_contacts(geoms)
+        nf, nb = len(self.foot_geoms), len(self.base_geoms)
+        return {
+            "feet": flags[:, :nf],
+            "base": flags[:, nf:nf + nb].any(-1),
+            "legs": flags[:, nf + nb:].sum(-1),
+        }
+
+    # -- control -------------------------------------------------------------------------------
+    def apply_action(self, action: torch.Tensor):
+        """Joint position targets = default + action_scale * action, then one control step."""
+        self.sim.ctrl.copy_(self.default_joint_pos + self.action_scale * action)
+        self.sim.step()
+
+    def diverged(self) -> torch.Tensor:
+        bad = self.sim.diverged()
+        self.num_diverged += bad.sum()
+        return bad
+
+    # -- resets --------------------------------------------------------------------------------
+    def _uniform(self, lo: float, hi: float, shape, gen: torch.Generator) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(shape, device=self.device, generator=gen)
+
+    def reset(self, mask: torch.Tensor, gen: torch.Generator, origin_xy: torch.Tensor | None = None,
+              yaw: torch.Tensor | None = None):
+        """Reset the worlds in ``mask`` to a randomised standing state (and resample physics)."""
+        n, dev, ic = self.num_envs, self.device, self.init_cfg
+        qpos = self.sim.init_qpos.expand(n, -1).clone()
+        if origin_xy is not None:
+            qpos[:, 0:2] = origin_xy
+        if ic.xy_range > 0:
+            qpos[:, 0:2] += self._uniform(-ic.xy_range, ic.xy_range, (n, 2), gen)
+        if yaw is None:
+            yaw = self._uniform(-torch.pi, torch.pi, (n,), gen) if ic.random_yaw else torch.zeros(n, device=dev)
+        zero = torch.zeros(n, device=dev)
+        qpos[:, 3:7] = quat_from_euler_zyx(yaw, zero, zero)
+        qpos[:, 7:19] = self.default_joint_pos * self._uniform(*ic.joint_scale, (n, 12), gen)
+        lo, hi = self.joint_limits.unbind(-1)
+        qpos[:, 7:19] = torch.minimum(torch.maximum(qpos[:, 7:19], lo), hi)
+        qvel = torch.zeros(n, self.mjm.nv, device=dev)
+        qvel[:, 0:3] = self._uniform(-ic.lin_vel, ic.lin_vel, (n, 3), gen)
+        qvel[:, 3:6] = self._uniform(-ic.ang_vel, ic.ang_vel, (n, 3), gen)
+        ctrl = self.default_joint_pos.expand(n, 12)
+        self.randomize(mask, gen)
+        self.sim.reset(mask, qpos, qvel, ctrl)
+
+    def randomize(self, mask: torch.Tensor, gen: torch.Generator):
+        """Sample friction, restitution, base mass and COM for the worlds in ``mask``."""
+        rc, n = self.rand_cfg, self.num_envs
+        fields = self.sim.default_model_fields
+        friction = fields["geom_friction"].clone()
+        solref = fields["geom_solref"].clone()
+        mass = fields["body_mass"].clone()
+        ipos = fields["body_ipos"].clone()
+        if rc.enabled:
+            mu = self._uniform(*rc.friction, (n,), gen)
+            contact_geoms = torch.cat([self.foot_geoms, self.base_geoms, self.leg_geoms,
+                                       torch.tensor([self.floor_geom], device=self.device)])
+            friction[:, contact_geoms, 0] = mu.unsqueeze(-1)
+            zeta = restitution_to_damping_ratio(self._uniform(*rc.restitution, (n,), gen))
+            solref[:, self.foot_geoms, 1] = zeta.unsqueeze(-1)
+            dm = self._uniform(*rc.added_mass, (n,), gen)
+            mass[:, self.base_body] += dm
+            ipos[:, self.base_body] += self._uniform(*rc.com_shift, (n, 3), gen)
+            self.friction = torch.where(mask, mu, self.friction)
+            self.added_mass = torch.where(mask, dm, self.added_mass)
+        self.sim.randomize(mask, geom_friction=friction, geom_solref=solref, body_mass=mass,
+                           body_ipos=ipos)
+
+
+@dataclass
+class ProprioConfig:
+    """Scales and noise of the low-level controller's observation frame (uniform noise)."""
+
+    ang_vel_scale: float = 0.25
+    joint_vel_scale: float = 0.05
+    command_scale: tuple[float, float, float, float] = (2.0, 2.0, 0.25, 1.0)
+    noise: bool = True
+    noise_ang_vel: float = 0.2
+    noise_gravity: float = 0.05
+    noise_joint_pos: float = 0.01
+    noise_joint_vel: float = 1.5
+    history: int = 5
+
+
+PROPRIO_FRAME = 3 + 3 + 4 + 12 + 12 + 12  # ang vel, gravity, commands, joint pos / vel, last action
+
+
+class ProprioHistory:
+    """The low-level controller's observation: ``history`` frames of
+    [angular velocity, projected gravity, 4 commands, joint positions - default, joint velocities,
+    last action], newest last, flattened to ``[N, history * 46]``.
+
+    Shared by the locomotion task (which trains the controller) and the loco-manipulation task
+    (which runs it), so that both build exactly the same input.
+    """
+
+    def __init__(self, robot: Go2, cfg: ProprioConfig):
+        if cfg.history <= 0:
+            raise ValueError(f"proprio.history must be positive, got {cfg.history}")
+        self.robot = robot
+        self.cfg = cfg
+        self.buffer = torch.zeros(robot.num_envs, cfg.history, PROPRIO_FRAME, device=robot.device)
+        self.command_scale = torch.tensor(cfg.command_scale, device=robot.device)
+
+    @property
+    def size(self) -> int:
+        return self.cfg.history * PROPRIO_FRAME
+
+    def frame(self, commands: torch.Tensor, last_action: torch.Tensor, gen: torch.Generator | None) -> torch.Tensor:
+        r, c = self.robot, self.cfg
+        parts = [
+            r.ang_vel_b * c.ang_vel_scale,
+            r.projected_gravity,
+            commands * self.command_scale,
+            r.joint_pos - r.default_joint_pos,
+            r.joint_vel * c.joint_vel_scale,
+            last_action,
+        ]
+        frame = torch.cat(parts, -1)
+        if c.noise and gen is not None:
+            scale = torch.cat([
+                torch.full((3,), c.noise_ang_vel * c.ang_vel_scale),
+                torch.full((3,), c.noise_gravity),
+                torch.zeros(4),
+                torch.full((12,), c.noise_joint_pos),
+                torch.full((12,), c.noise_joint_vel * c.joint_vel_scale),
+                torch.zeros(12),
+            ]).to(frame.device)
+            frame = frame + scale * (2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1)
+        return torch.nan_to_num(frame, nan=0.0, posinf=0.0, neginf=0.0)
+
+    def push(self, frame: torch.Tensor, reset: torch.Tensor | None = None) -> torch.Tensor:
+        """Append a frame; worlds in ``reset`` are refilled with it. Returns the flat history."""
+        rolled = torch.cat([self.buffer[:, 1:], frame.unsqueeze(1)], 1)
+        if reset is not None:
+            filled = frame.unsqueeze(1).expand_as(self.buffer)
+            rolled = torch.where(reset.view(-1, 1, 1), filled, rolled)
+        self.buffer.copy_(rolled)
+        return self.buffer.flatten(1)

@@ -1,0 +1,438 @@
+"""SigLoMa loco-manipulation: reach the optimal grasp or release pose of an object that the robot
+sees only through its ego-centric camera.
+
+The env emits what the perception transforms read (object points and normals in the camera
+frame, the camera pose) plus proprioception, and computes the paper's reward (table 3), success,
+failure and the Active Sampling Curriculum. ``make_siglona_env`` stacks the perception pipeline
+of the config on top of it (SigmaPointTransform -> SigmaPointNoise -> BlindSpotDrift ->
+HistoryStack) and drops the raw clouds from the rollout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from . import rewards as R
+from .bases import ControlledGo2, IdealTracker
+from .curriculum import INIT_NEAR, INIT_REPLAY, ActiveSamplingCurriculum, ASCConfig
+from .go2 import RandomizationConfig
+from .object_bank import ObjectBank, ObjectSetConfig
+from .robot import RobotConfig, cam_rotation_base_cv
+from .rotations import euler_zyx, make_transform, quat_from_euler_zyx, quat_rotate, quat_to_mat
+from .sim import SimConfig
+from .task import (TASK_NAMES, TASK_RELEASE, TaskGeometryConfig, is_failure, is_success,
+                   optimal_pose, path_distance, pose_errors, weighted_errors)
+
+
+@dataclass
+class RewardConfig:
+    sigma: float = 0.04
+    k: float = 1.0
+    use_hint: bool = True
+    weights: dict = field(default_factory=lambda: dict(R.DEFAULT_WEIGHTS))
+
+    def __post_init__(self):
+        unknown = set(self.weights) - set(R.REWARD_TERMS)
+        if unknown:
+            raise KeyError(f"unknown reward term(s) {sorted(unknown)} in task.reward.weights; "
+                           f"known: {sorted(R.REWARD_TERMS)}")
+        if self.sigma <= 0:
+            raise ValueError(f"task.reward.sigma must be positive, got {self.sigma}")
+
+
+@dataclass
+class SpawnConfig:
+    ahead: tuple[float, float] = (1.0, 3.0)
+    aside: tuple[float, float] = (-1.0, 1.0)
+    release_prob: float = 0.4
+    # near-optimal starts: EE on the hint -> optimal segment, plus this much xy noise / yaw noise
+    near_xy_noise: float = 0.1
+    near_yaw_noise: float = 0.3
+
+
+@dataclass
+class CameraRandomization:
+    enabled: bool = True
+    pos: tuple[float, float, float] = (0.02, 0.005, 0.02)       # +- m, x y z
+    rot_deg: tuple[float, float, float] = (0.5, 2.0, 0.5)       # +- deg, roll pitch yaw
+
+
+@dataclass
+class ObsNoiseConfig:
+    enabled: bool = True
+    lin_vel: float = 0.1
+    ang_vel: float = 0.1
+    gravity: float = 0.1
+
+
+@dataclass
+class LocoManipConfig:
+    num_envs: int = 4096
+    device: str = "cuda"
+    episode_s: float = 6.0
+    success_hold_s: float = 1.0
+    action_clip: tuple[float, float, float, float] = (0.5, 0.5, 0.5, math.pi / 6)
+    action_bound_scale: float = 1.5
+    base: str = "go2"               # go2 (simulated, default) | ideal (unit tests only)
+    controller: str = "default"     # path of a controller file; "default" is the shipped one
+    controller_obs_size: int | None = None  # input width of a TorchScript controller
+    min_gravity_z: float = -0.5
+    objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
+    spawn: SpawnConfig = field(default_factory=SpawnConfig)
+    geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    asc: ASCConfig = field(default_factory=ASCConfig)
+    camera_randomization: CameraRandomization = field(default_factory=CameraRandomization)
+    obs_noise: ObsNoiseConfig = field(default_factory=ObsNoiseConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    randomization: RandomizationConfig = field(
+        default_factory=lambda: RandomizationConfig(friction=(0.2, 5.0), restitution=(0.0, 0.9)))
+
+    def __post_init__(self):
+        if self.num_envs <= 0:
+            raise ValueError(f"num_envs must be positive, got {self.num_envs}")
+        if any(c <= 0 for c in self.action_clip) or self.action_bound_scale < 1.0:
+            raise ValueError("task.action_clip must be positive and task.action_bound_scale >= 1")
+        if self.base not in ("go2", "ideal"):
+            raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
+
+
+PROPRIO_SIZE = 3 + 3 + 3 + 4 + 3  # gravity, lin vel, ang vel, previous action, task one-hot
+CRITIC_SIZE = PROPRIO_SIZE + 3 + 2 + 1 + 1 + 3 + 1
+INIT_STATE_DIM = 8  # object index, object x, y, yaw, up-axis, robot x, y, yaw
+
+
+class LocoManipEnv(EnvBase):
+    """Batched SigLoMa task as a TorchRL env.
+
+    Keys written: ``"points_c"`` / ``"normals_c"`` [N, P, 3] (object surface in the camera frame,
+    OpenCV axes), ``"T_world_cam"`` [N, 4, 4], ``"proprio"`` [N, 16] (projected gravity, base
+    linear and angular velocity, previous action, task one-hot; noisy), ``"critic_obs"`` [N, 30]
+    (noiseless proprio + privileged pose errors), ``"task_type"`` [N] (0 short, 1 long,
+    2 release); ``"reward"``, ``"done"``, ``"terminated"``, ``"truncated"``, ``"success"``.
+    Action ``"action"`` [N, 4] = [v_x, v_y, w_z, pitch], bounded at ``action_bound_scale`` times the
+    clip of paper table 6; the env clips it and r_limit penalises the excess.
+    """
+
+    batch_locked = True
+
+    def __init__(self, cfg: LocoManipConfig, seed: int = 0, controller=None):
+        self.cfg = cfg
+        cfg.sim.nworld = cfg.num_envs
+        cfg.sim.device = cfg.device
+        super().__init__(device=cfg.device, batch_size=torch.Size([cfg.num_envs]))
+        n, dev = cfg.num_envs, torch.device(cfg.device)
+        if cfg.base == "go2":
+            if controller is None:
+                from .controller import load_controller
+
+                controller = load_controller(cfg.controller, device=dev, obs_size=cfg.controller_obs_size)
+            self.base = ControlledGo2(cfg.robot, cfg.sim, cfg.randomization, controller, cfg.min_gravity_z)
+            self.dt = self.base.dt
+        else:
+            self.dt = cfg.robot.timestep * cfg.sim.decimation
+            self.base = IdealTracker(n, dev, dt=self.dt)
+        self.max_steps = int(round(cfg.episode_s / self.dt))
+        self.hold_steps = max(1, int(round(cfg.success_hold_s / self.dt)))
+        self.bank = ObjectBank(cfg.objects, dev)
+        self.asc = ActiveSamplingCurriculum(cfg.asc, INIT_STATE_DIM, dev)
+        self.reward_weights = {k: float(v) for k, v in cfg.reward.weights.items() if float(v) != 0.0}
+        self.term_names = list(self.reward_weights)
+
+        cam = cfg.robot.camera
+        self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
+        self.cam_pos_b = torch.tensor(cam.pos, dtype=torch.float32, device=dev)
+        self.intrinsics = (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+        self.clip = torch.tensor(cfg.action_clip, dtype=torch.float32, device=dev)
+        self.gripper_b = torch.tensor(cfg.robot.gripper_center, dtype=torch.float32, device=dev)
+        self.gripper_b = self.gripper_b.expand(n, 3)
+
+        z = lambda *s, **k: torch.zeros(*s, device=dev, **k)  # noqa: E731
+        self.obj_idx = z(n, dtype=torch.long)
+        self.obj_pos = z(n, 3)
+        self.obj_rot = torch.eye(3, device=dev).expand(n, 3, 3).clone()
+        self.obj_extents = z(n, 3)
+        self.task = z(n, dtype=torch.long)
+        self.p_opt, self.p_hint, self.u = z(n, 3), z(n, 3), z(n, 3)
+        self.yaw_opt, self.pitch_opt = z(n), z(n)
+        self.T_base_cam = make_transform(self.cam_rot_b, self.cam_pos_b).expand(n, 4, 4).clone()
+        self.last_action = z(n, 4)
+        self.hold = z(n, dtype=torch.long)
+        self.step_count = z(n, dtype=torch.long)
+        self.init_state = z(n, INIT_STATE_DIM)
+        self.init_mode = z(n, dtype=torch.long)
+        self.ep_terms = z(n, len(self.term_names))
+        self._stats = self._zero_stats()
+        self._make_specs()
+        self.set_seed(seed)
+
+    # -- specs ---------------------------------------------------------------------------------
+    def _make_specs(self):
+        n, dev, p = self.cfg.num_envs, self.device, self.bank.num_points
+        bound = self.clip * self.cfg.action_bound_scale
+        self.observation_spec = Composite(
+            points_c=Unbounded((n, p, 3), device=dev),
+            normals_c=Unbounded((n, p, 3), device=dev),
+            T_world_cam=Unbounded((n, 4, 4), device=dev),
+            proprio=Unbounded((n, PROPRIO_SIZE), device=dev),
+            critic_obs=Unbounded((n, CRITIC_SIZE), device=dev),
+            task_type=Categorical(3, (n,), dtype=torch.long, device=dev),
+            success=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            shape=(n,), device=dev,
+        )
+        self.action_spec = Bounded(-bound.expand(n, 4), bound.expand(n, 4), (n, 4), device=dev)
+        self.reward_spec = Unbounded((n, 1), device=dev)
+        self.done_spec = Composite(
+            done=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            shape=(n,), device=dev,
+        )
+
+    def _set_seed(self, seed: int | None):
+        self.gen = torch.Generator(device=self.device)
+        self.gen.manual_seed(int(seed) if seed is not None else 0)
+        return seed
+
+    def _rand(self, *shape):
+        return torch.rand(*shape, device=self.device, generator=self.gen)
+
+    def _randn(self, *shape):
+        return torch.randn(*shape, device=self.device, generator=self.gen)
+
+    # -- episode initialisation ----------------------------------------------------------------
+    def _sample_uniform_state(self) -> torch.Tensor:
+        """Uniform initial state: robot at the origin facing +x, object 1-3 m ahead, +-1 m aside."""
+        n, sp = self.cfg.num_envs, self.cfg.spawn
+        release = self._rand(n) < sp.release_prob
+        obj = self.bank.sample(release, self.gen)
+        x = sp.ahead[0] + (sp.ahead[1] - sp.ahead[0]) * self._rand(n)
+        y = sp.aside[0] + (sp.aside[1] - sp.aside[0]) * self._rand(n)
+        yaw = (2 * self._rand(n) - 1) * math.pi
+        up = self.bank.sample_up_axis(obj, self.gen)
+        zero = torch.zeros(n, device=self.device)
+        return torch.stack([obj.float(), x, y, yaw, up.float(), zero, zero, zero], -1)
+
+    def _apply_object(self, state: torch.Tensor, mask: torch.Tensor):
+        """Place the objects of ``state`` and compute the task targets (for the envs in ``mask``)."""
+        obj = state[:, 0].long()
+        rot = self.bank.resting_rotation(obj, state[:, 4].long(), state[:, 3])
+        ext = self.bank.extents[obj]
+        pos = torch.stack([state[:, 1], state[:, 2], self.bank.resting_height(obj, rot)], -1)
+        ttype = self.bank.task_type(obj, self.cfg.geometry.aperture)
+        # The approach of tau_short / tau_release looks from the uniform start (the origin).
+        tgt = optimal_pose(pos, rot, ext, ttype, torch.zeros_like(pos[:, :2]), self.cfg.geometry)
+        m1, m2 = mask.unsqueeze(-1), mask.view(-1, 1, 1)
+        self.obj_idx.copy_(torch.where(mask, obj, self.obj_idx))
+        self.obj_pos.copy_(torch.where(m1, pos, self.obj_pos))
+        self.obj_rot.copy_(torch.where(m2, rot, self.obj_rot))
+        self.obj_extents.copy_(torch.where(m1, ext, self.obj_extents))
+        self.task.copy_(torch.where(mask, ttype, self.task))
+        self.p_opt.copy_(torch.where(m1, tgt.p_opt, self.p_opt))
+        self.p_hint.copy_(torch.where(m1, tgt.p_hint, self.p_hint))
+        self.u.copy_(torch.where(m1, tgt.u, self.u))
+        self.yaw_opt.copy_(torch.where(mask, tgt.yaw, self.yaw_opt))
+        self.pitch_opt.copy_(torch.where(mask, tgt.pitch, self.pitch_opt))
+
+    def _near_robot_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """A robot pose whose EE lies near the hint -> optimal segment, facing the approach."""
+        n, sp = self.cfg.num_envs, self.cfg.spawn
+        t = self._rand(n).unsqueeze(-1)
+        ee = self.p_hint + t * (self.p_opt - self.p_hint)
+        yaw = self.yaw_opt + sp.near_yaw_noise * (2 * self._rand(n) - 1)
+        fwd = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+        xy = ee[:, :2] - self.gripper_b[:, 0:1] * fwd + sp.near_xy_noise * (2 * self._rand(n, 2) - 1)
+        return xy, yaw
+
+    def _randomize_camera(self, mask: torch.Tensor):
+        cr, n = self.cfg.camera_randomization, self.cfg.num_envs
+        if not cr.enabled:
+            return
+        dpos = torch.tensor(cr.pos, device=self.device) * (2 * self._rand(n, 3) - 1)
+        drot = torch.deg2rad(torch.tensor(cr.rot_deg, device=self.device)) * (2 * self._rand(n, 3) - 1)
+        # Perturbation in the base frame: R = Rz(yaw) Ry(pitch) Rx(roll) applied to the nominal mount.
+        q = quat_from_euler_zyx(drot[:, 2], drot[:, 1], drot[:, 0])
+        rot = quat_to_mat(q) @ self.cam_rot_b
+        T = make_transform(rot, self.cam_pos_b + dpos)
+        self.T_base_cam.copy_(torch.where(mask.view(-1, 1, 1), T, self.T_base_cam))
+
+    # -- observations --------------------------------------------------------------------------
+    def camera_pose(self) -> torch.Tensor:
+        T_wb = make_transform(quat_to_mat(self.base.base_quat), self.base.base_pos)
+        return T_wb @ self.T_base_cam
+
+    def _clouds(self, T_wc: torch.Tensor):
+        R_wc, t_wc = T_wc[:, :3, :3], T_wc[:, :3, 3]
+        R_cw = R_wc.transpose(-1, -2)
+        M = R_cw @ self.obj_rot                                   # object -> camera rotation
+        t = (R_cw @ (self.obj_pos - t_wc).unsqueeze(-1)).squeeze(-1)
+        pts = self.bank.points[self.obj_idx]
+        nrm = self.bank.normals[self.obj_idx]
+        points_c = torch.einsum("nij,npj->npi", M, pts) + t.unsqueeze(1)
+        normals_c = torch.einsum("nij,npj->npi", M, nrm)
+        return points_c, normals_c
+
+    def _visible_count(self, points_c, normals_c) -> torch.Tensor:
+        fx, fy, cx, cy, w, h = self.intrinsics
+        z = points_c[..., 2]
+        zs = z.clamp_min(1e-3)
+        u = fx * points_c[..., 0] / zs + cx
+        v = fy * points_c[..., 1] / zs + cy
+        vis = ((normals_c * points_c).sum(-1) < 0) & (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        return vis.sum(-1)
+
+    def _state(self):
+        b = self.base
+        quat = b.base_quat
+        yaw, pitch, roll = euler_zyx(quat)
+        ee = b.base_pos + quat_rotate(quat, self.gripper_b)
+        from .task import Targets
+
+        tgt = Targets(self.p_opt, self.p_hint, self.yaw_opt, self.pitch_opt, self.u)
+        err = pose_errors(ee, yaw, pitch, roll, tgt)
+        e_pos, e_rot = weighted_errors(err, self.cfg.geometry)
+        T_wc = self.camera_pose()
+        points_c, normals_c = self._clouds(T_wc)
+        return {
+            "ee": ee, "err": err, "e_pos": e_pos, "e_rot": e_rot, "T_wc": T_wc,
+            "points_c": points_c, "normals_c": normals_c,
+            "d_path": path_distance(ee, tgt), "gravity_b": b.projected_gravity,
+            "lin_vel_b": b.lin_vel_b, "ang_vel_b": b.ang_vel_b,
+            "success": is_success(err, self.cfg.geometry),
+        }
+
+    def _observe(self, s) -> dict:
+        n = self.cfg.num_envs
+        onehot = torch.nn.functional.one_hot(self.task, 3).float()
+        clean = torch.cat([s["gravity_b"], s["lin_vel_b"], s["ang_vel_b"], self.last_action, onehot], -1)
+        noisy = clean
+        nc = self.cfg.obs_noise
+        if nc.enabled:
+            scale = torch.tensor([nc.gravity] * 3 + [nc.lin_vel] * 3 + [nc.ang_vel] * 3 + [0.0] * 7,
+                                 device=self.device)
+            noisy = clean + scale * self._randn(n, PROPRIO_SIZE)
+        err = s["err"]
+        visible = (self._visible_count(s["points_c"], s["normals_c"]) >= 10).float().unsqueeze(-1)
+        critic = torch.cat([
+            clean, err["dp"], err["dyaw"].unsqueeze(-1), err["dpitch"].unsqueeze(-1),
+            s["d_path"].unsqueeze(-1), (self.hold.float() / self.hold_steps).unsqueeze(-1),
+            self.obj_extents, visible,
+        ], -1)
+        fin = lambda x: torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)  # noqa: E731
+        return {
+            "points_c": fin(s["points_c"]), "normals_c": fin(s["normals_c"]), "T_world_cam": fin(s["T_wc"]),
+            "proprio": fin(noisy), "critic_obs": fin(critic), "task_type": self.task.clone(),
+        }
+
+    # -- reset / step --------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        n, dev = self.cfg.num_envs, self.device
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(n)
+        else:
+            mask = torch.ones(n, dtype=torch.bool, device=dev)
+        mode = self.asc.sample_modes(n, self.gen)
+        state = self._sample_uniform_state()
+        replay = self.asc.sample_replay(n, self.gen)
+        state = torch.where((mode == INIT_REPLAY).unsqueeze(-1), replay, state)
+        self._apply_object(state, mask)
+        xy, yaw = state[:, 5:7], state[:, 7]
+        near_xy, near_yaw = self._near_robot_pose()
+        near = mode == INIT_NEAR
+        xy = torch.where(near.unsqueeze(-1), near_xy, xy)
+        yaw = torch.where(near, near_yaw, yaw)
+        state = torch.cat([state[:, :5], xy, yaw.unsqueeze(-1)], -1)
+        self.init_state.copy_(torch.where(mask.unsqueeze(-1), state, self.init_state))
+        self.init_mode.copy_(torch.where(mask, mode, self.init_mode))
+        self.base.reset(mask, self.gen, xy, yaw)
+        self._randomize_camera(mask)
+        m1 = mask.unsqueeze(-1)
+        self.last_action.masked_fill_(m1, 0.0)
+        self.ep_terms.masked_fill_(m1, 0.0)
+        self.hold.masked_fill_(mask, 0)
+        self.step_count.masked_fill_(mask, 0)
+        obs = self._observe(self._state())
+        false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
+        return TensorDict({**obs, "success": false.clone(), "done": false,
+                           "terminated": false.clone(), "truncated": false.clone()},
+                          batch_size=self.batch_size, device=dev)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        clipped = torch.maximum(torch.minimum(action, self.clip), -self.clip)
+        self.base.apply_commands(clipped)
+        self.step_count += 1
+        s = self._state()
+        self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
+        succeeded = self.hold >= self.hold_steps
+        fell = self.base.fell()
+        terminated = succeeded | fell
+        truncated = (self.step_count >= self.max_steps) & ~terminated
+        s.update(action=action, action_clipped=clipped, last_action=self.last_action,
+                 v_base=s["lin_vel_b"][:, 0:2],
+                 out_of_fov=self._visible_count(s["points_c"], s["normals_c"]) < 10)
+        terms = torch.stack([R.REWARD_TERMS[k](s, self.cfg.reward) * w
+                             for k, w in self.reward_weights.items()], -1)
+        terms = torch.nan_to_num(terms, nan=0.0, posinf=0.0, neginf=0.0)
+        self.ep_terms += terms
+        self.last_action.copy_(action)
+        done = terminated | truncated
+        failed = fell | (truncated & is_failure(s["err"], self.cfg.geometry))
+        self.asc.record(done, succeeded, failed, self.init_state)
+        self._record(done, succeeded, failed)
+        obs = self._observe(s)
+        return TensorDict({
+            **obs, "reward": terms.sum(-1, keepdim=True), "success": succeeded.unsqueeze(-1),
+            "done": done.unsqueeze(-1), "terminated": terminated.unsqueeze(-1),
+            "truncated": truncated.unsqueeze(-1),
+        }, batch_size=self.batch_size, device=self.device)
+
+    # -- statistics and curriculum state -------------------------------------------------------
+    def _zero_stats(self):
+        z = lambda *s: torch.zeros(*s, device=self.device)  # noqa: E731
+        return {"episodes": z(3), "success": z(3), "failure": z(3), "length": z(()),
+                "terms": z(len(self.term_names))}
+
+    def _record(self, done, succeeded, failed):
+        d = done.float()
+        onehot = torch.nn.functional.one_hot(self.task, 3).float() * d.unsqueeze(-1)
+        self._stats["episodes"] += onehot.sum(0)
+        self._stats["success"] += (onehot * succeeded.float().unsqueeze(-1)).sum(0)
+        self._stats["failure"] += (onehot * failed.float().unsqueeze(-1)).sum(0)
+        self._stats["length"] += (self.step_count.float() * d).sum()
+        self._stats["terms"] += (self.ep_terms * d.unsqueeze(-1)).sum(0)
+
+    def pop_stats(self) -> dict[str, float]:
+        """Means over the episodes finished since the last call (one host sync)."""
+        p_near, p_fail = self.asc.probabilities()
+        s = {k: v.clone() for k, v in self._stats.items()}
+        s["p_near"], s["p_fail"], s["rho"] = p_near, p_fail, self.asc.rho
+        s["running_success"] = self.asc.success_rate
+        self._stats = self._zero_stats()
+        s = {k: v.tolist() for k, v in s.items()}
+        total = sum(s["episodes"])
+        out = {"episodes": total, "episode_length_s": s["length"] / max(total, 1.0) * self.dt,
+               "success_rate": sum(s["success"]) / max(total, 1.0),
+               "asc/p_near": s["p_near"], "asc/p_fail": s["p_fail"], "asc/rho": s["rho"],
+               "asc/running_success": s["running_success"]}
+        for i, name in enumerate(TASK_NAMES):
+            if s["episodes"][i] > 0:
+                out[f"success_rate/{name}"] = s["success"][i] / s["episodes"][i]
+                out[f"failure_rate/{name}"] = s["failure"][i] / s["episodes"][i]
+        for name, v in zip(self.term_names, s["terms"]):
+            out[f"reward/{name}"] = v / max(total, 1.0)
+        return out
+
+    def extra_state(self) -> dict:
+        return {"asc": self.asc.state_dict()}
+
+    def load_extra_state(self, state: dict):
+        if "asc" in state:
+            self.asc.load_state_dict(state["asc"])

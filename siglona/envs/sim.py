@@ -1,0 +1,225 @@
+"""One small owner of the MuJoCo Warp model, data, captured graphs and torch views.
+
+``WarpSim`` holds nothing but simulation state: tasks (locomotion, loco-manipulation) read and
+write the torch views it exposes (``qpos``, ``qvel``, ``ctrl``, ...) and call :meth:`step`,
+:meth:`reset` and :meth:`randomize`. On CUDA the ``decimation`` physics substeps are captured once
+as a CUDA graph and every call is ordered on torch's current stream, so torch code before and
+after a step needs no synchronisation. The same code runs on Warp's CPU device for tests.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+import warp as wp
+
+import mujoco_warp as mjw
+
+# Model fields that domain randomisation writes per world (leading dimension nworld).
+BATCHED_FIELDS = ("geom_friction", "geom_solref", "body_mass", "body_ipos")
+
+
+@dataclass
+class SimConfig:
+    nworld: int = 4096
+    device: str = "cuda"
+    decimation: int = 4
+    nconmax: int = 16
+    njmax: int = 96
+    graph: bool = True
+    # |qvel| above this (or a non-finite state) marks a world as diverged.
+    max_qvel: float = 1.0e3
+
+    def __post_init__(self):
+        for name in ("nworld", "decimation", "nconmax", "njmax"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"sim.{name} must be a positive integer, got {getattr(self, name)}")
+
+
+def _wp_device(device: torch.device) -> str:
+    return "cpu" if device.type == "cpu" else f"cuda:{device.index or 0}"
+
+
+class WarpSim:
+    """Batched MuJoCo Warp simulation of one ``mujoco.MjModel``.
+
+    Args:
+        mjm: the compiled host model (its first keyframe, if any, is the initial state).
+        cfg: sizes, device, decimation, graph capture.
+
+    Torch views (zero copy, shape ``[nworld, ...]``): ``qpos``, ``qvel``, ``ctrl``, ``qacc``,
+    ``actuator_force``, ``xpos``, ``xquat``, ``site_xpos``; per-world model fields in
+    :attr:`model_fields` (``geom_friction``, ``geom_solref``, ``body_mass``, ``body_ipos``).
+    """
+
+    def __init__(self, mjm: mujoco.MjModel, cfg: SimConfig):
+        self.cfg = cfg
+        self.mjm = mjm
+        self.nworld = int(cfg.nworld)
+        self.decimation = int(cfg.decimation)
+        self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(f"sim.device={cfg.device!r} but torch sees no CUDA device")
+        wp.init()
+        self.wp_device = wp.get_device(_wp_device(self.device))
+
+        mjd = mujoco.MjData(mjm)
+        if mjm.nkey:
+            mujoco.mj_resetDataKeyframe(mjm, mjd, 0)
+        mujoco.mj_forward(mjm, mjd)
+        self.mjd = mjd
+
+        with wp.ScopedDevice(self.wp_device):
+            self.m = mjw.put_model(mjm, batch_sizes={f: self.nworld for f in BATCHED_FIELDS})
+            # The menagerie's MJX settings run one solver iteration by design: do not print each time.
+            self.m.opt.warn_overflow &= ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+            self.d = mjw.put_data(mjm, mjd, nworld=self.nworld, nconmax=int(cfg.nconmax),
+                                  njmax=int(cfg.njmax))
+            self._reset_mask_wp = wp.zeros(self.nworld, dtype=bool)
+
+        t = wp.to_torch
+        d = self.d
+        self.qpos = t(d.qpos)
+        self.qvel = t(d.qvel)
+        self.ctrl = t(d.ctrl)
+        self.qacc = t(d.qacc)
+        self.actuator_force = t(d.actuator_force)
+        self.xpos = t(d.xpos)
+        self.xquat = t(d.xquat)
+        self.site_xpos = t(d.site_xpos)
+        self.time = t(d.time)
+        self.reset_mask = t(self._reset_mask_wp)
+        self._contact_geom = t(d.contact.geom)
+        self._contact_world = t(d.contact.worldid)
+        self._contact_dist = t(d.contact.dist)
+        self._nacon = t(d.nacon)
+        self.model_fields = {f: t(getattr(self.m, f)) for f in BATCHED_FIELDS}
+        self.default_model_fields = {k: v.clone() for k, v in self.model_fields.items()}
+        # Initial state (keyframe 0) broadcast over worlds, for resets.
+        self.init_qpos = torch.as_tensor(mjd.qpos, dtype=torch.float32, device=self.device)
+        self.init_ctrl = torch.as_tensor(mjd.ctrl, dtype=torch.float32, device=self.device)
+
+        self._torch_stream = self._wp_stream = None
+        self._graphs: dict[str, object] = {}
+        self._use_graph = bool(cfg.graph) and self.wp_device.is_cuda
+        self._warm_up()
+
+    # -- streams and graphs ------------------------------------------------------------------
+    def _stream(self):
+        """Warp work is queued on torch's current stream, so it orders with torch's work."""
+        if self.wp_device.is_cuda:
+            ts = torch.cuda.current_stream(self.device)
+            if ts != self._torch_stream:
+                self._torch_stream, self._wp_stream = ts, wp.stream_from_torch(ts)
+            return wp.ScopedStream(self._wp_stream, sync_enter=False)
+        return wp.ScopedDevice(self.wp_device)
+
+    def _physics(self):
+        for _ in range(self.decimation):
+            mjw.step(self.m, self.d)
+
+    def _reset_worlds(self):
+        mjw.reset_data(self.m, self.d, reset=self._reset_mask_wp)
+
+    def _forward(self):
+        mjw.forward(self.m, self.d)
+
+    def _warm_up(self):
+        """Run each entry point once (compiling its kernels), then capture graphs on CUDA."""
+        fns = {"physics": self._physics, "reset": self._reset_worlds, "forward": self._forward}
+        with wp.ScopedDevice(self.wp_device):
+            for fn in fns.values():
+                fn()
+            if self._use_graph:
+                # Capture on a side stream (the legacy default stream cannot capture); the graphs
+                # are launched on torch's stream later.
+                capture_stream = wp.Stream(self.wp_device)
+                wp.synchronize_device(self.wp_device)
+                for name, fn in fns.items():
+                    try:
+                        with wp.ScopedCapture(device=self.wp_device, stream=capture_stream) as cap:
+                            fn()
+                        self._graphs[name] = cap.graph
+                    except Exception as err:  # pragma: no cover - depends on the driver
+                        warnings.warn(f"CUDA graph capture of {name!r} failed ({err}); running eagerly")
+            wp.synchronize_device(self.wp_device)
+        # Leave the worlds in their initial state.
+        self.reset_mask.fill_(True)
+        self._run("reset")
+        self.qpos.copy_(self.init_qpos.expand_as(self.qpos))
+        self.ctrl.copy_(self.init_ctrl.expand_as(self.ctrl))
+        self._run("forward")
+        self.reset_mask.fill_(False)
+
+    def _run(self, name: str):
+        with self._stream():
+            graph = self._graphs.get(name)
+            if graph is not None:
+                wp.capture_launch(graph)
+            else:
+                {"physics": self._physics, "reset": self._reset_worlds, "forward": self._forward}[name]()
+
+    # -- public API --------------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        """Control period: decimation x physics timestep."""
+        return self.decimation * float(self.mjm.opt.timestep)
+
+    def step(self):
+        """Advance every world by ``decimation`` physics steps with the current ``ctrl``."""
+        self._run("physics")
+
+    def reset(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor | None = None,
+              ctrl: torch.Tensor | None = None):
+        """Reset the worlds where ``mask`` is True to ``qpos`` / ``qvel`` / ``ctrl`` ([nworld, ...]
+        tensors; rows outside the mask are ignored) and recompute their kinematics.
+
+        Works on device without a host sync: the mask is copied into the sim's own buffer and the
+        reset graph clears only the masked worlds.
+        """
+        self.reset_mask.copy_(mask)
+        self._run("reset")
+        m = mask.unsqueeze(-1)
+        self.qpos.copy_(torch.where(m, qpos, self.qpos))
+        if qvel is not None:
+            self.qvel.copy_(torch.where(m, qvel, self.qvel))
+        if ctrl is not None:
+            self.ctrl.copy_(torch.where(m, ctrl, self.ctrl))
+        self._run("forward")
+
+    def diverged(self) -> torch.Tensor:
+        """Worlds whose state is non-finite or exploding (bool [nworld]); computed on device."""
+        bad = ~torch.isfinite(self.qpos).all(-1) | ~torch.isfinite(self.qvel).all(-1)
+        return bad | (self.qvel.abs() > self.cfg.max_qvel).any(-1)
+
+    def geom_contacts(self, geom_ids: torch.Tensor) -> torch.Tensor:
+        """Per-world contact flags for the given geoms (bool [nworld, len(geom_ids)]).
+
+        Scatters the active contacts (index < nacon, dist < 0 margin included) of the whole batch
+        into a [nworld, ngeom] table on device.
+        """
+        ngeom = self.mjm.ngeom
+        n = self._contact_geom.shape[0]
+        active = torch.arange(n, device=self.device) < self._nacon[0]
+        active = active & (self._contact_dist < 1e-3)
+        table = torch.zeros(self.nworld * ngeom, device=self.device, dtype=torch.float32)
+        world = self._contact_world.long().clamp(0, self.nworld - 1)
+        for col in range(2):
+            g = self._contact_geom[:, col].long().clamp(0, ngeom - 1)
+            table.index_add_(0, world * ngeom + g, active.float())
+        return table.view(self.nworld, ngeom)[:, geom_ids] > 0
+
+    def randomize(self, mask: torch.Tensor, **fields: torch.Tensor):
+        """Write per-world model fields for the worlds in ``mask``: ``name=value`` with value of the
+        field's shape [nworld, ...]; unknown names raise."""
+        for name, value in fields.items():
+            if name not in self.model_fields:
+                raise KeyError(f"{name!r} is not a per-world model field; choose from {BATCHED_FIELDS}")
+            dst = self.model_fields[name]
+            shape = (-1,) + (1,) * (dst.dim() - 1)
+            dst.copy_(torch.where(mask.view(shape), value.to(dst.dtype), dst))

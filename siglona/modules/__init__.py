@@ -1,0 +1,47 @@
+"""Networks: observation normaliser, TCN, dual-horizon encoders, actor / critic for PPO."""
+
+from .encoders import (
+    ENCODERS,
+    EncoderModule,
+    FlatEncoder,
+    SigmaEncoder,
+    make_gru_module,
+    make_mlp,
+    make_recurrent_primers,
+)
+from .normalizer import ObsNormalizer, RunningMeanVar, norm_key
+from .policy import (
+    DEFAULT_POLICY_CFG,
+    DISTRIBUTIONS,
+    ActorHead,
+    ExportedActor,
+    PolicyParts,
+    build_policy,
+    export_actor,
+    resolve_policy_cfg,
+)
+from .tcn import TCN, TemporalBlock, make_activation
+
+__all__ = [
+    "ENCODERS",
+    "DISTRIBUTIONS",
+    "DEFAULT_POLICY_CFG",
+    "ActorHead",
+    "EncoderModule",
+    "ExportedActor",
+    "FlatEncoder",
+    "ObsNormalizer",
+    "PolicyParts",
+    "RunningMeanVar",
+    "SigmaEncoder",
+    "TCN",
+    "TemporalBlock",
+    "build_policy",
+    "export_actor",
+    "make_activation",
+    "make_gru_module",
+    "make_mlp",
+    "make_recurrent_primers",
+    "norm_key",
+    "resolve_policy_cfg",
+]

@@ -1,0 +1,124 @@
+"""The SigLoMa training / evaluation pipeline: the loco-manipulation env under the perception
+transforms chosen by the ``perception`` config group.
+
+``sim50`` (training): SigmaPointTransform -> SigmaPointNoise -> BlindSpotDrift -> HistoryStack.
+``kf5hz``: SigmaPointTransform -> SigmaPointNoise -> LowRateMeasurement (5 Hz, 200 ms) ->
+KFUpsample -> HistoryStack. ``raw5hz`` (No KF): the same measurements held until the next one.
+The raw clouds are dropped from the rollout (``ExcludeTransform``): they are 2 x P x 3 floats per
+step and nothing downstream needs them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
+
+from .config import from_dict, to_container
+
+
+@dataclass
+class SigmaConfig:
+    alpha_range: tuple[float, float] = (1.0, 1.5)
+    min_visible: int = 10
+
+
+@dataclass
+class NoiseConfig:
+    enabled: bool = True
+    scale_std: float = 0.1
+    rot_std: float = 0.1
+    noise_per: str = "frame"
+    max_delay_s: float = 0.05
+    drop_prob: float = 0.05
+    refresh_steps: tuple[int, int] = (1, 2)
+
+
+@dataclass
+class BlindSpotConfig:
+    enabled: bool = True
+    sigma: float = 0.01
+    d_max: float = 0.10
+
+
+@dataclass
+class MeasurementConfig:
+    period: int = 10   # steps between detections (5 Hz at 50 Hz control)
+    latency: int = 10  # steps of detector latency (200 ms)
+    random_phase: bool = True
+
+
+@dataclass
+class HistoryConfig:
+    short_len: int = 5
+    long_len: int = 10
+    long_stride: int = 10
+    pad: str = "zero"
+
+
+@dataclass
+class PerceptionConfig:
+    mode: str = "sim50"
+    sigma: SigmaConfig = field(default_factory=SigmaConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    blind_spot: BlindSpotConfig = field(default_factory=BlindSpotConfig)
+    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
+    history: HistoryConfig = field(default_factory=HistoryConfig)
+
+    def __post_init__(self):
+        if self.mode not in ("sim50", "kf5hz", "raw5hz"):
+            raise ValueError(f"perception.mode must be sim50, kf5hz or raw5hz, got {self.mode!r}")
+
+
+def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0) -> list:
+    """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period."""
+    from .transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
+                             PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
+
+    K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+    ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
+                              min_visible=pcfg.sigma.min_visible, seed=seed)]
+    nc = pcfg.noise
+    if nc.enabled:
+        ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
+                                  max_delay_s=nc.max_delay_s, dt=dt, drop_prob=nc.drop_prob,
+                                  refresh_steps=tuple(nc.refresh_steps), seed=seed + 1))
+    if pcfg.mode == "sim50":
+        bc = pcfg.blind_spot
+        ts.append(BlindSpotDrift(sigma=bc.sigma, d_max=bc.d_max, enabled=bc.enabled, seed=seed + 2))
+    else:
+        mc = pcfg.measurement
+        ts.append(LowRateMeasurement(period=mc.period, latency=mc.latency, hold=pcfg.mode == "raw5hz",
+                                     random_phase=mc.random_phase, seed=seed + 3))
+        if pcfg.mode == "kf5hz":
+            ts.append(KFUpsample(dt=dt, max_delay=mc.latency, intrinsics=K))
+        else:
+            ts.append(_HeldMeasurementAsSigma())
+    hc = pcfg.history
+    ts.append(HistoryStack(short_len=hc.short_len, long_len=hc.long_len, long_stride=hc.long_stride,
+                           pad=hc.pad))
+    ts.append(ExcludeTransform("points_c", "normals_c"))
+    return ts
+
+
+def _HeldMeasurementAsSigma():
+    """raw5hz: the held measurement is what the policy sees (renamed onto ``sigma_points``)."""
+    from torchrl.envs import RenameTransform
+
+    return RenameTransform(in_keys=["sigma_meas"], out_keys=["sigma_points"], create_copy=True)
+
+
+def make_siglona_env(cfg, device: str, controller=None):
+    """LocoManipEnv (from ``cfg.task``, ``cfg.robot``, ``cfg.env``) under the perception chain of
+    ``cfg.perception``."""
+    from .envs.loco_manip import LocoManipConfig, LocoManipEnv
+
+    task = dict(to_container(cfg.task))
+    task.pop("name", None)
+    common = {"num_envs": int(cfg.env.num_envs), "device": device,
+              "robot": to_container(cfg.robot), "sim": to_container(cfg.env.sim)}
+    lcfg = from_dict(LocoManipConfig, {**task, **common}, "task")
+    base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
+    pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
+    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed))
+    return TransformedEnv(base, Compose(*ts))

@@ -1,0 +1,280 @@
+"""PPO with TorchRL pieces: ``Collector``, ``GAE``, ``ClipPPOLoss`` and a replay buffer sampled
+without replacement. The whole algorithm is :meth:`PPO.train`; every hyper-parameter comes from
+the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs.utils import ExplorationType
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+
+@dataclass
+class PPOConfig:
+    steps_per_env: int = 8
+    num_minibatches: int = 4
+    epochs: int = 5
+    lr: float = 3.0e-4
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 1.0
+    loss_critic_type: str = "l2"
+    clip_value: float | None = 0.2
+    normalize_advantage: bool = True
+    max_grad_norm: float = 1.0
+    kl_adaptive: bool = False
+    desired_kl: float = 0.01
+    lr_min: float = 1.0e-5
+    lr_max: float = 1.0e-2
+    max_iterations: int = 10000
+    max_minutes: float | None = None
+    save_every: int = 100
+    log_every: int = 1
+    print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
+
+    def __post_init__(self):
+        for name in ("steps_per_env", "num_minibatches", "epochs", "max_iterations", "save_every",
+                     "log_every"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"algo.{name} must be a positive integer, got {getattr(self, name)}")
+        for name in ("lr", "desired_kl", "clip_epsilon"):
+            if float(getattr(self, name)) <= 0:
+                raise ValueError(f"algo.{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
+            raise ValueError(f"algo.gamma must lie in (0, 1] and algo.lmbda in [0, 1], got "
+                             f"{self.gamma}, {self.lmbda}")
+        if self.loss_critic_type not in ("l1", "l2", "smooth_l1"):
+            raise ValueError(f"algo.loss_critic_type must be l1, l2 or smooth_l1, got {self.loss_critic_type!r}")
+
+
+def save_checkpoint(path: str | Path, state: dict):
+    """Write ``state`` atomically: to a temporary file beside ``path``, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, map_location=None) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    return torch.load(path, map_location=map_location, weights_only=True)
+
+
+class PPO:
+    """PPO on a batched TorchRL env.
+
+    Args:
+        env: a batched env (batch size [num_envs]) on the training device.
+        parts: the policy parts of :func:`siglona.modules.build_policy` (actor, critic, normalizer,
+            recurrent flag).
+        cfg: :class:`PPOConfig`.
+        logger: an object with ``log_scalar(name, value, step)`` (see :mod:`siglona.logging`).
+        run_dir: where checkpoints go.
+        extra_state: callables ``() -> dict`` and ``(dict) -> None`` for state that must survive a
+            resume besides the networks (the curriculum of the loco-manipulation env).
+    """
+
+    def __init__(self, env, parts, cfg: PPOConfig, logger=None, run_dir: str | Path = ".",
+                 get_extra_state=None, set_extra_state=None, progress: bool = True):
+        self.env = env
+        self.parts = parts
+        self.actor, self.critic = parts.actor, parts.critic
+        self.normalizer = parts.normalizer
+        self.cfg = cfg
+        self.logger = logger
+        self.run_dir = Path(run_dir)
+        self.get_extra_state = get_extra_state
+        self.set_extra_state = set_extra_state
+        self.progress = progress
+        self.device = env.device
+        self.num_envs = int(env.batch_size[0])
+        self.frames_per_batch = self.num_envs * cfg.steps_per_env
+        self.recurrent = bool(getattr(parts, "recurrent", False))
+
+        self.loss = ClipPPOLoss(
+            self.actor, self.critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
+            entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+            loss_critic_type=cfg.loss_critic_type, normalize_advantage=cfg.normalize_advantage,
+            clip_value=cfg.clip_value,
+        )
+        self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False)
+        self.lr = cfg.lr
+        params = list(self.loss.parameters())
+        self.optim = torch.optim.Adam(params, lr=self.lr)
+        # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
+        if self.recurrent:
+            size, self.minibatch = self.num_envs, max(1, self.num_envs // cfg.num_minibatches)
+        else:
+            size, self.minibatch = self.frames_per_batch, max(1, self.frames_per_batch // cfg.num_minibatches)
+        self.buffer = ReplayBuffer(
+            storage=LazyTensorStorage(size, device=self.device),
+            sampler=SamplerWithoutReplacement(drop_last=True),
+            batch_size=self.minibatch,
+        )
+        self.iteration = 0
+        self.frames = 0
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        state = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optimizer": self.optim.state_dict(),
+            "iteration": self.iteration,
+            "frames": self.frames,
+            "lr": self.lr,
+        }
+        if self.get_extra_state is not None:
+            state["extra"] = self.get_extra_state()
+        return state
+
+    def load_state_dict(self, state: dict):
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.optim.load_state_dict(state["optimizer"])
+        self.iteration = int(state["iteration"])
+        self.frames = int(state["frames"])
+        self.lr = float(state["lr"])
+        self._set_lr(self.lr)
+        if self.set_extra_state is not None and "extra" in state:
+            self.set_extra_state(state["extra"])
+
+    def save(self, name: str = "checkpoint.pt", extra: dict | None = None) -> Path:
+        state = self.state_dict()
+        if extra:
+            state.update(extra)
+        path = self.run_dir / name
+        save_checkpoint(path, state)
+        return path
+
+    # -- the algorithm -------------------------------------------------------------------------
+    def _set_lr(self, lr: float):
+        self.lr = lr
+        for group in self.optim.param_groups:
+            group["lr"] = lr
+
+    def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        if self.normalizer is not None:
+            self.normalizer.update(batch)
+        with torch.no_grad():
+            self.gae(batch)
+        data = batch if self.recurrent else batch.reshape(-1)
+        self.buffer.empty()
+        self.buffer.extend(data)
+        sums: dict[str, torch.Tensor] = {}
+        count = 0
+        for _ in range(cfg.epochs):
+            for _ in range(len(self.buffer) // self.minibatch):
+                mb = self.buffer.sample()
+                out = self.loss(mb)
+                total = out["loss_objective"] + out["loss_critic"]
+                if "loss_entropy" in out.keys():
+                    total = total + out["loss_entropy"]
+                self.optim.zero_grad(set_to_none=True)
+                total.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
+                self.optim.step()
+                if cfg.kl_adaptive and "kl_approx" in out.keys():
+                    kl = float(out["kl_approx"].detach())  # one sync per minibatch, not per env step
+                    if kl > 2.0 * cfg.desired_kl:
+                        self._set_lr(max(cfg.lr_min, self.lr / 1.5))
+                    elif 0.0 < kl < 0.5 * cfg.desired_kl:
+                        self._set_lr(min(cfg.lr_max, self.lr * 1.5))
+                for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx",
+                            "clip_fraction", "ESS"):
+                    if key in out.keys():
+                        sums[key] = sums.get(key, 0.0) + out[key].detach().float().mean()
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach()
+                count += 1
+        logs = {k: v / max(count, 1) for k, v in sums.items()}
+        logs["advantage_std"] = batch["advantage"].std()
+        logs["value_target_mean"] = batch["value_target"].mean()
+        return logs
+
+    def train(self, on_iteration=None):
+        """Collect and update until ``max_iterations`` or ``max_minutes``; returns the last logs.
+
+        ``on_iteration(ppo, logs)`` is called after each iteration (for videos, evaluation)."""
+        cfg = self.cfg
+        collector = Collector(
+            self.env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1,
+            device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
+        )
+        import json
+        import sys
+
+        bar = None
+        metrics = open(self.run_dir / "metrics.jsonl", "a")
+        if self.progress and sys.stderr.isatty():
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=cfg.max_iterations, initial=self.iteration, unit="it", dynamic_ncols=True)
+        start = time.perf_counter()
+        t_last = start
+        logs: dict = {}
+        try:
+            for batch in collector:
+                t_collect = time.perf_counter()
+                train_logs = self._update(batch)
+                self.iteration += 1
+                self.frames += batch.numel()
+                now = time.perf_counter()
+                if self.iteration % cfg.log_every == 0 or self.iteration >= cfg.max_iterations:
+                    logs = {k: float(v) for k, v in train_logs.items()}  # one sync per iteration
+                    logs["reward_step_mean"] = float(batch["next", "reward"].mean())
+                    if hasattr(self.env, "pop_stats"):
+                        logs.update({f"env/{k}": v for k, v in self.env.pop_stats().items()})
+                    logs["lr"] = self.lr
+                    logs["frames"] = self.frames
+                    logs["fps"] = batch.numel() / max(now - t_last, 1e-9)
+                    logs["fps_collect"] = batch.numel() / max(t_collect - t_last, 1e-9)
+                    logs["time_s"] = now - start
+                    if self.logger is not None:
+                        for k, v in logs.items():
+                            self.logger.log_scalar(k, v, step=self.frames)
+                    metrics.write(json.dumps({"iteration": self.iteration, **logs}) + "\n")
+                    metrics.flush()
+                    if bar is not None:
+                        bar.set_postfix(r=f"{logs['reward_step_mean']:.3f}", fps=f"{logs['fps']:.0f}")
+                    elif self.progress and self.iteration % cfg.print_every == 0:
+                        keys = [k for k in ("env/success_rate", "env/episode_length_s",
+                                            "env/reward/tracking_lin_vel", "env/fall_rate") if k in logs]
+                        extra = " ".join(f"{k.split('/')[-1]}={logs[k]:.3f}" for k in keys)
+                        print(f"[it {self.iteration} | {self.frames:.3e} frames | {logs['time_s']:.0f}s] "
+                              f"r={logs['reward_step_mean']:.4f} fps={logs['fps']:.0f} "
+                              f"collect_fps={logs['fps_collect']:.0f} lr={self.lr:.1e} {extra}", flush=True)
+                t_last = now
+                if bar is not None:
+                    bar.update(1)
+                if self.iteration % cfg.save_every == 0:
+                    self.save()
+                if on_iteration is not None:
+                    on_iteration(self, logs)
+                out_of_time = cfg.max_minutes is not None and (now - start) / 60.0 >= cfg.max_minutes
+                if self.iteration >= cfg.max_iterations or out_of_time:
+                    break
+        finally:
+            collector.shutdown()
+            metrics.close()
+            if bar is not None:
+                bar.close()
+        self.save()
+        return logs

@@ -1,0 +1,96 @@
+"""What ``train.py`` runs: build the env, the policy and PPO from a Hydra config, then train."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import torch
+
+from .config import ConfigError, from_dict, to_container
+
+
+def _resolve_device(name: str) -> str:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={name!r} but torch sees no CUDA device; pass device=cpu")
+    return name
+
+
+def git_commit() -> str:
+    try:
+        root = Path(__file__).resolve().parents[1]
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if out.returncode == 0 else "unknown"
+    except Exception:
+        return "unknown"
+
+
+def make_env(cfg, device: str):
+    """The (transformed) TorchRL env that ``cfg.task`` names."""
+    task = dict(to_container(cfg.task))
+    name = task.pop("name")
+    common = {
+        "num_envs": int(cfg.env.num_envs),
+        "device": device,
+        "robot": to_container(cfg.robot),
+        "sim": to_container(cfg.env.sim),
+    }
+    if name == "locomotion":
+        from .envs.locomotion import LocomotionConfig, LocomotionEnv
+
+        lcfg = from_dict(LocomotionConfig, {**task, **common}, "task")
+        return LocomotionEnv(lcfg, seed=int(cfg.seed))
+    if name == "siglona":
+        from .pipeline import make_siglona_env
+
+        return make_siglona_env(cfg, device)
+    raise ConfigError(f"task.name={name!r} is unknown; choose locomotion or siglona")
+
+
+def train(cfg, run_dir: str | Path):
+    """Train with PPO as configured; returns the final logs."""
+    from omegaconf import OmegaConf
+
+    from .loggers import LoggerConfig, MultiLogger
+    from .modules import build_policy
+    from .ppo import PPO, PPOConfig, load_checkpoint
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    device = _resolve_device(str(cfg.device))
+    torch.manual_seed(int(cfg.seed))
+    algo = from_dict(PPOConfig, cfg.algo, "algo")
+    env = make_env(cfg, device)
+    parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+    for t in getattr(parts, "primers", []) or []:
+        env.append_transform(t)
+    parts.actor.to(device)
+    parts.critic.to(device)
+
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    resolved["commit"] = git_commit()
+    (run_dir / "config.json").write_text(json.dumps(resolved, indent=2))
+    lcfg = from_dict(LoggerConfig, cfg.logger, "logger")
+    logger = MultiLogger(lcfg, exp_name=str(cfg.run_name), run_dir=run_dir, config=resolved)
+
+    base = getattr(env, "base_env", env)
+    ppo = PPO(env, parts, algo, logger=logger, run_dir=run_dir,
+              get_extra_state=getattr(base, "extra_state", None),
+              set_extra_state=getattr(base, "load_extra_state", None))
+    if cfg.resume:
+        ppo.load_state_dict(load_checkpoint(cfg.resume, map_location=device))
+    env.set_seed(int(cfg.seed))
+    try:
+        logs = ppo.train()
+    finally:
+        logger.close()
+    if str(cfg.task.name) == "locomotion":
+        from .envs.controller import save_controller
+
+        save_controller(run_dir / "controller.pt", parts, cfg, commit=resolved["commit"],
+                        iteration=ppo.iteration, frames=ppo.frames)
+    return logs

@@ -1,0 +1,87 @@
+"""Shared plumbing of the stateful perception transforms (reset key, generator, lazy state)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+from siglona.transforms._geometry import lazy_generator, reset_mask
+
+
+class PerceptionTransform(Transform):
+    """Base class: per-env state allocated lazily, a private ``torch.Generator``, reset masks.
+
+    Subclasses implement ``_init_state(batch_shape, device, dtype)`` (allocate everything as
+    if all envs were just reset), ``_step_state(...)`` and ``_reset_state(...)`` through their
+    own ``_call`` / ``_reset``. The state lives in plain attributes, is (re)allocated when the
+    batch shape or device of the incoming data changes (a Python-level shape check, no host
+    sync), and is dropped by :meth:`clone`, so that clones never share buffers.
+
+    Outside an environment, calling the transform (``transform(td)``) runs one step
+    (``_call``); the first call allocates the state as if every env had just been reset.
+    """
+
+    def __init__(self, in_keys, out_keys, *, seed: int = 0, reset_key=None):
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.seed = int(seed)
+        self._generator: torch.Generator | None = None
+        self._user_reset_key = reset_key
+        self._state_batch_shape: torch.Size | None = None
+        self._state_device: torch.device | None = None
+
+    # ------------------------------------------------------------------ plumbing
+    @property
+    def reset_key(self):
+        if self._user_reset_key is not None:
+            return self._user_reset_key
+        parent = self.parent
+        if parent is not None:
+            keys = parent.reset_keys
+            if len(keys) > 1:
+                raise RuntimeError(
+                    f"{type(self).__name__}: the parent env has several reset keys {keys}; "
+                    "pass reset_key= to the constructor."
+                )
+            if len(keys) == 1:
+                return keys[0]
+        return "_reset"
+
+    def generator(self, device) -> torch.Generator:
+        """The transform's own generator, on ``device`` (created from ``seed`` on first use)."""
+        self._generator = lazy_generator(self._generator, self.seed, device)
+        return self._generator
+
+    def set_seed(self, seed: int) -> None:
+        """Re-seeds the transform's generator (takes effect at the next random draw)."""
+        self.seed = int(seed)
+        self._generator = None
+
+    def _state_matches(self, batch_shape, device) -> bool:
+        return self._state_batch_shape == torch.Size(batch_shape) and self._state_device == torch.device(device)
+
+    def _mark_state(self, batch_shape, device) -> None:
+        self._state_batch_shape = torch.Size(batch_shape)
+        self._state_device = torch.device(device)
+
+    def _clear_state(self) -> None:
+        self._state_batch_shape = None
+        self._state_device = None
+
+    def clone(self):
+        other = super().clone()
+        other._clear_state()
+        other._generator = None
+        return other
+
+    def _get_reset_mask(self, tensordict, batch_shape, device) -> torch.Tensor:
+        return reset_mask(tensordict, self.reset_key, batch_shape, device)
+
+    def _get_input(self, tensordict: TensorDictBase, key):
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"{type(self).__name__}: key {key!r} not found in {tensordict}")
+        return value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)

@@ -1,0 +1,190 @@
+"""Short and long observation windows (the dual-horizon inputs of the TCN encoder)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+
+from siglona.transforms._stateful import PerceptionTransform
+
+__all__ = ["HistoryStack"]
+
+
+class HistoryStack(PerceptionTransform):
+    """Keeps, per env, a short window (every step) and a long window (every ``long_stride`` steps).
+
+    Let ``c`` be the per-env step counter, 0 on the frame returned by the (partial) reset and
+    +1 at each step, and ``f(c)`` the in_key's value (flattened to ``F`` features) at that step.
+    Both windows are ordered oldest first, newest last, and their newest entry is always the
+    current frame ``f(c)``.
+
+    * short window (length ``short_len``, default 5): ``[f(c-4), ..., f(c-1), f(c)]``.
+    * long window (length ``long_len``, default 10), ``long_mode="sliding"`` (default):
+      ``[f(c - 9 s), ..., f(c - s), f(c)]`` with ``s = long_stride`` (default 10), i.e. the
+      frames exactly ``0, s, 2s, ...`` steps ago, a uniform 5 Hz sequence at 50 Hz control
+      (a ring of ``(long_len - 1) s + 1`` frames is kept).
+    * long window, ``long_mode="strided"``: the older entries are the frames whose counter is a
+      multiple of ``s``, and the newest is the current frame:
+      ``[f(s(m-8)), ..., f(s m), f(c)]`` for ``m = floor((c-1) / s)`` when ``c % s != 0``, and
+      ``[f(s(m-9)), ..., f(s(m-1)), f(s m)]`` when ``c = s m``. The window shifts by one slot at
+      the step after each multiple of ``s`` (when ``c % s == 1``); in between its newest slot
+      is overwritten by the current frame (as a 5 Hz buffer updated when the counter hits a
+      multiple of the stride, plus the live frame).
+
+    Entries that would precede the reset (negative counters) are padding: zeros
+    (``pad="zero"``, default) or the reset frame ``f(0)`` (``pad="first"``).
+
+    Reads ``in_keys`` (default ``["sigma_points"]``), any trailing shape, flattened over the
+    dims after the tensordict's batch dims. Writes, for each in_key, two ``out_keys``
+    (default ``["sigma_short", "sigma_long"]``): ``[*B, short_len, F]`` and
+    ``[*B, long_len, F]``, same dtype as the input. Several in_keys: pass
+    ``2 * len(in_keys)`` out_keys, ``[short_1, long_1, short_2, long_2, ...]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from siglona.transforms import HistoryStack
+        >>> h = HistoryStack(short_len=3, long_len=2, long_stride=2)
+        >>> for c in range(4):
+        ...     td = h(TensorDict({"sigma_points": torch.full((1, 7, 3), float(c))}, [1]))
+        >>> td["sigma_short"][0, :, 0].tolist(), td["sigma_long"][0, :, 0].tolist()
+        ([1.0, 2.0, 3.0], [1.0, 3.0])
+    """
+
+    def __init__(
+        self,
+        in_keys: Sequence[NestedKey] = ("sigma_points",),
+        out_keys: Sequence[NestedKey] = ("sigma_short", "sigma_long"),
+        *,
+        short_len: int = 5,
+        long_len: int = 10,
+        long_stride: int = 10,
+        pad: str = "zero",
+        long_mode: str = "sliding",
+        reset_key: NestedKey | None = None,
+    ):
+        in_keys, out_keys = list(in_keys), list(out_keys)
+        if len(out_keys) != 2 * len(in_keys) or not in_keys:
+            raise ValueError("HistoryStack needs two out_keys (short, long) per in_key")
+        if pad not in ("zero", "first"):
+            raise ValueError("pad must be 'zero' or 'first'")
+        if long_mode not in ("sliding", "strided"):
+            raise ValueError("long_mode must be 'sliding' or 'strided'")
+        if min(short_len, long_len, long_stride) < 1:
+            raise ValueError("short_len, long_len and long_stride must be >= 1")
+        super().__init__(in_keys, out_keys, reset_key=reset_key)
+        self.short_len = int(short_len)
+        self.long_len = int(long_len)
+        self.long_stride = int(long_stride)
+        self.pad = pad
+        self.long_mode = long_mode
+        if long_mode == "sliding":
+            self.ring_len = max(self.short_len, (self.long_len - 1) * self.long_stride + 1)
+        else:
+            self.ring_len = self.short_len
+        self._head = 0
+        self.count: torch.Tensor | None = None  # [*B] steps since reset
+        self._ring: dict = {}  # in_key -> [ring_len, *B, F]
+        self._first: dict = {}  # in_key -> [*B, F]
+        self._long: dict = {}  # in_key -> [*B, long_len, F] (strided mode)
+
+    def _frames(self, td):
+        nb = td.batch_dims
+        out = []
+        for key in self.in_keys:
+            value = self._get_input(td, key)
+            out.append(value.reshape(value.shape[:nb] + (-1,)))
+        return out
+
+    def _allocate(self, frames, batch, device):
+        self._head = 0
+        self.count = torch.zeros(batch, dtype=torch.long, device=device)
+        self._short_off = torch.arange(self.short_len - 1, -1, -1, device=device)
+        self._long_off = torch.arange(self.long_len - 1, -1, -1, device=device) * self.long_stride
+        for key, f in zip(self.in_keys, frames):
+            ring = f.new_zeros((self.ring_len,) + f.shape)
+            ring[0] = f
+            self._ring[key] = ring
+            self._first[key] = f.clone()
+            if self.long_mode == "strided":
+                self._long[key] = self._pad_value(f).unsqueeze(-2).expand(*f.shape[:-1], self.long_len, f.shape[-1]).clone()
+                self._long[key][..., -1, :] = f
+        self._mark_state(batch, device)
+
+    def _pad_value(self, first):
+        return first if self.pad == "first" else torch.zeros_like(first)
+
+    def _window(self, key, off):
+        """Frames ``off`` steps ago (a device tensor of offsets, oldest first) -> ``[*B, len, F]``."""
+        ring = self._ring[key]
+        idx = torch.remainder(self._head - off, self.ring_len)  # no host->device copy
+        win = ring.index_select(0, idx)  # [len, *B, F]
+        win = win.movedim(0, -2)  # [*B, len, F]
+        ok = off <= self.count.unsqueeze(-1)  # [*B, len]
+        pad = self._pad_value(self._first[key]).unsqueeze(-2)
+        return torch.where(ok.unsqueeze(-1), win, pad)
+
+    def _write(self, td):
+        for i, key in enumerate(self.in_keys):
+            td.set(self.out_keys[2 * i], self._window(key, self._short_off))
+            if self.long_mode == "sliding":
+                td.set(self.out_keys[2 * i + 1], self._window(key, self._long_off))
+            else:
+                td.set(self.out_keys[2 * i + 1], self._long[key].clone())
+        return td
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        frames = self._frames(next_tensordict)
+        batch, device = next_tensordict.batch_size, frames[0].device
+        if not self._state_matches(batch, device):
+            self._allocate(frames, batch, device)
+            return self._write(next_tensordict)
+        self._head = (self._head + 1) % self.ring_len
+        self.count = self.count + 1
+        if self.long_mode == "strided":
+            shift = (torch.remainder(self.count, self.long_stride) == (1 % self.long_stride))[..., None, None]
+        for key, f in zip(self.in_keys, frames):
+            self._ring[key][self._head] = f
+            if self.long_mode == "strided":
+                long = self._long[key]
+                cur = f.unsqueeze(-2)
+                shifted = torch.cat([long[..., 1:, :], cur], -2)
+                kept = torch.cat([long[..., :-1, :], cur], -2)
+                self._long[key] = torch.where(shift, shifted, kept)
+        return self._write(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        frames = self._frames(tensordict_reset)
+        batch, device = tensordict_reset.batch_size, frames[0].device
+        if not self._state_matches(batch, device):
+            self._allocate(frames, batch, device)
+            return self._write(tensordict_reset)
+        mask = self._get_reset_mask(tensordict, batch, device)
+        m = mask.unsqueeze(-1)
+        self.count = torch.where(mask, torch.zeros_like(self.count), self.count)
+        for key, f in zip(self.in_keys, frames):
+            ring = self._ring[key]
+            ring[self._head] = torch.where(m, f, ring[self._head])
+            self._first[key] = torch.where(m, f, self._first[key])
+            if self.long_mode == "strided":
+                fresh = self._pad_value(f).unsqueeze(-2).expand(self._long[key].shape).clone()
+                fresh[..., -1, :] = f
+                self._long[key] = torch.where(m.unsqueeze(-1), fresh, self._long[key])
+        return self._write(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch = observation_spec.shape
+        nb = len(batch)
+        for i, key in enumerate(self.in_keys):
+            spec = observation_spec[key]
+            F = math.prod(spec.shape[nb:])
+            for j, length in ((2 * i, self.short_len), (2 * i + 1, self.long_len)):
+                observation_spec[self.out_keys[j]] = Unbounded(
+                    shape=(*batch, length, F), dtype=spec.dtype, device=spec.device
+                )
+        return observation_spec

@@ -1,0 +1,222 @@
+"""Sigma Points of a partially visible object (SigLoMa paper, section 3.2)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, Unbounded
+
+from siglona.transforms._geometry import as_intrinsics, PinholeIntrinsics, project_points, symmetric_eig3
+from siglona.transforms._stateful import PerceptionTransform
+
+__all__ = ["SigmaPointTransform", "compute_sigma_points", "sigma_points_uvd", "NUM_SIGMA_POINTS"]
+
+NUM_SIGMA_POINTS = 7
+
+
+def compute_sigma_points(
+    points_c: torch.Tensor,
+    normals_c: torch.Tensor,
+    alpha: torch.Tensor | float,
+    intrinsics: PinholeIntrinsics | None = None,
+    min_visible: int = 10,
+    near: float = 1e-3,
+):
+    """Sigma Points of the visible part of a point cloud, batched and sync-free.
+
+    Args:
+        points_c: ``[*B, N, 3]`` surface points in the camera frame (OpenCV).
+        normals_c: ``[*B, N, 3]`` unit outward normals in the camera frame.
+        alpha: ``[*B]`` tensor or a float, the spread factor.
+        intrinsics: pinhole model, defaults to the FACTS.md camera.
+        min_visible: fewer visible points than this makes the result invalid.
+        near: a point must have ``z > near`` to be visible.
+
+    Visible set: back-face test ``n . p < 0`` AND the projection lies in the image
+    (``0 <= u < W``, ``0 <= v < H``) AND ``z > near``. No occlusion test. Weights
+    ``w_i = max(0, -n . p / |p|^3)`` on visible points, 0 elsewhere (normalised to sum 1
+    for the moments). Weighted centroid ``mu`` and covariance ``Sigma`` (centred), eigen-pairs
+    ``(lambda_k, e_k)`` with ``lambda_1 >= lambda_2 >= lambda_3`` (see
+    :func:`~siglona.transforms._geometry.symmetric_eig3` for the sign convention: the
+    largest-magnitude component of each ``e_k`` is positive).
+
+    Returns:
+        ``(sigma [*B, 7, 3], valid [*B] bool, visible [*B, N] bool, weights [*B, N])`` with the
+        7 points ordered ``[mu, mu + a1, mu - a1, mu + a2, mu - a2, mu + a3, mu - a3]`` where
+        ``a_k = alpha sqrt(lambda_k) e_k``. Invalid entries of ``sigma`` are exactly 0.
+    """
+    K = as_intrinsics(intrinsics)
+    p = points_c
+    n = normals_c
+    batch = p.shape[:-2]
+    u, v, z = project_points(p, K, near)
+    ndotp = (n * p).sum(-1)
+    visible = (
+        (ndotp < 0)
+        & (z > near)
+        & (u >= 0)
+        & (u < K.width)
+        & (v >= 0)
+        & (v < K.height)
+    )
+    r = p.norm(dim=-1).clamp_min(near)
+    weights = torch.where(visible, (-ndotp / (r * r * r)).clamp_min(0.0), torch.zeros_like(ndotp))
+    count = visible.sum(-1)
+    valid = count >= min_visible
+    total = weights.sum(-1, keepdim=True)
+    wn = weights / total.clamp_min(torch.finfo(p.dtype).tiny)
+    mu = (wn.unsqueeze(-1) * p).sum(-2)  # [*B, 3]
+    d = p - mu.unsqueeze(-2)
+    cov = (wn.unsqueeze(-1) * d).transpose(-1, -2) @ d  # [*B, 3, 3]
+    evals, evecs = symmetric_eig3(cov)
+    if not isinstance(alpha, torch.Tensor):
+        alpha = torch.full(batch, float(alpha), dtype=p.dtype, device=p.device)
+    axes = (alpha.to(p.dtype)[..., None, None] * evals.clamp_min(0.0).sqrt().unsqueeze(-2) * evecs)
+    axes = axes.transpose(-1, -2)  # [*B, k, 3]: row k is a_k
+    mu_ = mu.unsqueeze(-2)
+    sigma = torch.cat(
+        [mu_, mu_ + axes[..., 0:1, :], mu_ - axes[..., 0:1, :], mu_ + axes[..., 1:2, :],
+         mu_ - axes[..., 1:2, :], mu_ + axes[..., 2:3, :], mu_ - axes[..., 2:3, :]],
+        dim=-2,
+    )
+    sigma = torch.where(valid[..., None, None], sigma, torch.zeros_like(sigma))
+    return sigma, valid, visible, weights
+
+
+def sigma_points_uvd(sigma: torch.Tensor, intrinsics: PinholeIntrinsics | None = None, near: float = 1e-3):
+    """``(u, v, depth)`` of points ``[..., 3]`` (pixels, pixels, metres); depth clamped for the division."""
+    u, v, z = project_points(sigma, as_intrinsics(intrinsics), near)
+    return torch.stack([u, v, z], dim=-1)
+
+
+class SigmaPointTransform(PerceptionTransform):
+    """Turns an object point cloud seen by the camera into 7 Sigma Points and a validity flag.
+
+    Reads (``in_keys``, in this order):
+        * ``"points_c"`` ``[*B, N, 3]`` float: object surface points in the current camera frame.
+        * ``"normals_c"`` ``[*B, N, 3]`` float: their unit outward normals, same frame.
+
+    Writes (``out_keys``, in this order):
+        * ``"sigma_points"`` ``[*B, 7, 3]`` float: ``[mu, mu +- a1, mu +- a2, mu +- a3]``
+          (see :func:`compute_sigma_points`), zeros where invalid.
+        * ``"sigma_valid"`` ``[*B]`` bool: at least ``min_visible`` visible points.
+        * ``uvd_key`` (optional, e.g. ``"sigma_uvd"``) ``[*B, 7, 3]``: pixel ``u``, ``v`` and
+          depth of each Sigma Point, zeros where invalid.
+        * ``alpha_key`` (optional) ``[*B]``: the spread factor of the episode.
+
+    State: the spread factor ``alpha ~ U(alpha_range)`` per env, resampled at every (partial)
+    reset from the transform's own generator (paper: per episode).
+
+    Args:
+        in_keys, out_keys: see above.
+        uvd_key, alpha_key: optional extra outputs (``None``: not written).
+        intrinsics: :class:`PinholeIntrinsics` (or mapping / 6-sequence); FACTS.md defaults.
+        alpha_range: ``(low, high)`` of the uniform spread factor, default ``(1.0, 1.5)``.
+        min_visible: validity threshold on the number of visible points (default 10).
+        near: minimum depth of a visible point (default 1e-3 m).
+        seed: seed of the transform's generator.
+        reset_key: the reset entry to read; defaults to the parent's single reset key.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from siglona.transforms import SigmaPointTransform
+        >>> n = torch.nn.functional.normalize(torch.randn(4, 500, 3), dim=-1)
+        >>> pts = 0.05 * n + torch.tensor([0.0, 0.1, 1.0])    # spheres 1 m ahead
+        >>> td = TensorDict({"points_c": pts, "normals_c": n}, batch_size=[4])
+        >>> td = SigmaPointTransform(uvd_key="sigma_uvd")(td)
+        >>> td["sigma_points"].shape, td["sigma_valid"].all().item()
+        (torch.Size([4, 7, 3]), True)
+
+    Inside an env: ``TransformedEnv(env, SigmaPointTransform())`` with any env that writes
+    the two input keys.
+    """
+
+    def __init__(
+        self,
+        in_keys: Sequence[NestedKey] = ("points_c", "normals_c"),
+        out_keys: Sequence[NestedKey] = ("sigma_points", "sigma_valid"),
+        *,
+        uvd_key: NestedKey | None = None,
+        alpha_key: NestedKey | None = None,
+        intrinsics=None,
+        alpha_range: tuple[float, float] = (1.0, 1.5),
+        min_visible: int = 10,
+        near: float = 1e-3,
+        seed: int = 0,
+        reset_key: NestedKey | None = None,
+    ):
+        in_keys, out_keys = list(in_keys), list(out_keys)
+        if len(in_keys) != 2 or len(out_keys) != 2:
+            raise ValueError("SigmaPointTransform takes in_keys=(points, normals) and out_keys=(sigma, valid)")
+        super().__init__(in_keys, out_keys, seed=seed, reset_key=reset_key)
+        self.uvd_key = uvd_key
+        self.alpha_key = alpha_key
+        self.intrinsics = as_intrinsics(intrinsics)
+        self.alpha_range = (float(alpha_range[0]), float(alpha_range[1]))
+        self.min_visible = int(min_visible)
+        self.near = float(near)
+        self.alpha: torch.Tensor | None = None
+
+    # ------------------------------------------------------------------ state
+    def _sample_alpha(self, batch_shape, device, dtype):
+        lo, hi = self.alpha_range
+        g = self.generator(device)
+        return lo + (hi - lo) * torch.rand(batch_shape, generator=g, device=device, dtype=dtype)
+
+    def _ensure_state(self, points):
+        batch, device = points.shape[:-2], points.device
+        if not self._state_matches(batch, device):
+            self.alpha = self._sample_alpha(batch, device, points.dtype)
+            self._mark_state(batch, device)
+
+    # ------------------------------------------------------------------ compute
+    def _compute(self, td: TensorDictBase) -> TensorDictBase:
+        points = self._get_input(td, self.in_keys[0])
+        normals = self._get_input(td, self.in_keys[1])
+        self._ensure_state(points)
+        sigma, valid, _, _ = compute_sigma_points(
+            points, normals, self.alpha, self.intrinsics, self.min_visible, self.near
+        )
+        td.set(self.out_keys[0], sigma)
+        td.set(self.out_keys[1], valid)
+        if self.uvd_key is not None:
+            uvd = sigma_points_uvd(sigma, self.intrinsics, self.near)
+            td.set(self.uvd_key, torch.where(valid[..., None, None], uvd, torch.zeros_like(uvd)))
+        if self.alpha_key is not None:
+            td.set(self.alpha_key, self.alpha.clone())
+        return td
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._compute(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        points = self._get_input(tensordict_reset, self.in_keys[0])
+        batch, device = points.shape[:-2], points.device
+        if self._state_matches(batch, device):
+            mask = self._get_reset_mask(tensordict, batch, device)
+            fresh = self._sample_alpha(batch, device, points.dtype)
+            self.alpha = torch.where(mask, fresh, self.alpha)
+        else:
+            self._ensure_state(points)
+        return self._compute(tensordict_reset)
+
+    # ------------------------------------------------------------------ specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        in_spec = observation_spec[self.in_keys[0]]
+        batch = observation_spec.shape
+        device, dtype = in_spec.device, in_spec.dtype
+        observation_spec[self.out_keys[0]] = Unbounded(
+            shape=(*batch, NUM_SIGMA_POINTS, 3), dtype=dtype, device=device
+        )
+        observation_spec[self.out_keys[1]] = Categorical(2, shape=batch, dtype=torch.bool, device=device)
+        if self.uvd_key is not None:
+            observation_spec[self.uvd_key] = Unbounded(
+                shape=(*batch, NUM_SIGMA_POINTS, 3), dtype=dtype, device=device
+            )
+        if self.alpha_key is not None:
+            observation_spec[self.alpha_key] = Unbounded(shape=batch, dtype=dtype, device=device)
+        return observation_spec

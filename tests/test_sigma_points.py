@@ -1,0 +1,223 @@
+"""SigmaPointTransform and compute_sigma_points against a float64 NumPy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from _dummy_env import DummyPointCloudEnv
+from siglona.transforms import PinholeIntrinsics, SigmaPointTransform, compute_sigma_points, symmetric_eig3
+
+K = PinholeIntrinsics()
+
+
+# ---------------------------------------------------------------------------- NumPy reference
+def np_visible_weights(p, n, near=1e-3):
+    """Visibility and weights straight from the paper's definitions (float64)."""
+    p = np.asarray(p, np.float64)
+    n = np.asarray(n, np.float64)
+    z = p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K.fx * p[..., 0] / z + K.cx
+        v = K.fy * p[..., 1] / z + K.cy
+    ndotp = np.sum(n * p, -1)
+    vis = (ndotp < 0) & (z > near) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    r = np.linalg.norm(p, axis=-1)
+    w = np.where(vis, np.maximum(0.0, -ndotp / r**3), 0.0)
+    return vis, w
+
+
+def np_sigma(p, n, alpha, min_visible=10):
+    """One cloud ``(N, 3)`` -> (sigma (7, 3), valid, evals desc, evecs columns)."""
+    vis, w = np_visible_weights(p, n)
+    if vis.sum() < min_visible:
+        return np.zeros((7, 3)), False, None, None
+    p = np.asarray(p, np.float64)
+    wn = w / w.sum()
+    mu = wn @ p
+    d = p - mu
+    cov = (wn[:, None] * d).T @ d
+    lam, E = np.linalg.eigh(cov)
+    lam, E = lam[::-1], E[:, ::-1]
+    pts = [mu]
+    for k in range(3):
+        a = alpha * np.sqrt(max(lam[k], 0.0)) * E[:, k]
+        pts += [mu + a, mu - a]
+    return np.stack(pts), True, lam, E
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def ellipsoid_clouds(rng, batch, n=400):
+    """Anisotropic ellipsoid surfaces (distinct semi-axes) at random poses in front of the camera."""
+    pts, nrm = [], []
+    for _ in range(batch):
+        axes = np.sort(rng.uniform(0.02, 0.15, 3))[::-1] * np.array([1.0, 0.7, 0.4])
+        u = rng.normal(size=(n, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        R = random_rotation(rng)
+        x = u * axes
+        g = u / axes  # gradient of the implicit function -> outward normal
+        g /= np.linalg.norm(g, axis=1, keepdims=True)
+        centre = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.1, 0.1), rng.uniform(0.8, 2.0)])
+        pts.append(x @ R.T + centre)
+        nrm.append(g @ R.T)
+    return np.stack(pts).astype(np.float32), np.stack(nrm).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- unit tests
+def test_visibility_mask_and_weights_match_reference():
+    rng = np.random.default_rng(0)
+    # points spread in and out of the frustum, some behind the camera, random normals
+    p = np.stack(
+        [rng.uniform(-3, 3, (6, 2000)), rng.uniform(-2, 2, (6, 2000)), rng.uniform(-1, 4, (6, 2000))], -1
+    ).astype(np.float32)
+    n = rng.normal(size=p.shape)
+    n = (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
+    _, valid, vis, w = compute_sigma_points(torch.from_numpy(p), torch.from_numpy(n), 1.0)
+    vis_ref, w_ref = np_visible_weights(p, n)
+    assert 0.05 < vis_ref.mean() < 0.5  # the cloud really mixes visible and hidden points
+    np.testing.assert_array_equal(vis.numpy(), vis_ref)
+    np.testing.assert_allclose(w.numpy(), w_ref, rtol=1e-5, atol=1e-7)
+    assert valid.all()
+
+
+def test_sigma_points_match_reference_up_to_pair_order():
+    rng = np.random.default_rng(1)
+    p, n = ellipsoid_clouds(rng, 12)
+    alpha = rng.uniform(1.0, 1.5, 12).astype(np.float32)
+    sigma, valid, _, _ = compute_sigma_points(torch.from_numpy(p), torch.from_numpy(n), torch.from_numpy(alpha))
+    sigma = sigma.double().numpy()
+    assert valid.all()
+    for b in range(12):
+        ref, ok, lam, E = np_sigma(p[b], n[b], alpha[b])
+        assert ok
+        assert np.all(np.diff(lam) < 0) and lam[2] > 1e-7  # distinct eigenvalues: order is defined
+        scale = np.linalg.norm(ref[1] - ref[0])
+        np.testing.assert_allclose(sigma[b, 0], ref[0], atol=1e-5)
+        for k in range(3):
+            got = sigma[b, 1 + 2 * k : 3 + 2 * k]
+            want = ref[1 + 2 * k : 3 + 2 * k]
+            err = min(np.abs(got - want).max(), np.abs(got - want[::-1]).max())
+            assert err < 2e-3 * scale + 2e-5, (b, k, err)
+            # documented sign convention: the largest-|component| of s_k+ - mu is positive
+            offset = got[0] - sigma[b, 0]
+            assert offset[np.argmax(np.abs(offset))] > 0
+        # s_k+ - mu = alpha sqrt(lambda_k) e_k: lengths give the eigenvalues, descending
+        lengths = np.linalg.norm(sigma[b, 1::2] - sigma[b, 0], axis=-1)
+        np.testing.assert_allclose(lengths, alpha[b] * np.sqrt(lam), rtol=1e-3)
+
+
+def test_symmetric_eig3_matches_numpy_including_degenerate():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(500, 3, 3))
+    A = X @ X.transpose(0, 2, 1)
+    Q = np.stack([random_rotation(rng) for _ in range(100)])
+    A[:100] = Q @ np.diag([2.0, 2.0, 0.5]) @ Q.transpose(0, 2, 1)  # repeated eigenvalue
+    A[100:110] = 0.0
+    evals, V = symmetric_eig3(torch.from_numpy(A))
+    evals, V = evals.numpy(), V.numpy()
+    ref = np.linalg.eigvalsh(A)[:, ::-1]
+    np.testing.assert_allclose(evals, ref, atol=1e-10)
+    np.testing.assert_allclose(V.transpose(0, 2, 1) @ V, np.broadcast_to(np.eye(3), V.shape), atol=1e-10)
+    np.testing.assert_allclose(V @ (evals[:, :, None] * V.transpose(0, 2, 1)), A, atol=1e-10)
+    lead = np.take_along_axis(V, np.abs(V).argmax(1)[:, None, :], 1)
+    assert np.all(lead >= 0)
+
+
+def test_invalid_is_finite_zeros():
+    rng = np.random.default_rng(3)
+    p, n = ellipsoid_clouds(rng, 4)
+    p, n = torch.from_numpy(p), torch.from_numpy(n)
+    p[0, :, 2] *= -1.0  # behind the camera
+    p[1] = p[1] + torch.tensor([50.0, 0.0, 0.0])  # far out of the image
+    n[2] = torch.nn.functional.normalize(p[2], dim=-1)  # every normal faces away
+    p[3, 9:] = p[3, 9:] + torch.tensor([0.0, 0.0, -10.0])  # only 9 points left in front
+    sigma, valid, vis, w = compute_sigma_points(p, n, 1.2, min_visible=10)
+    assert not valid.any()
+    assert torch.isfinite(sigma).all() and (sigma == 0).all()
+    assert torch.isfinite(w).all()
+    # degenerate but valid: all visible points at one place -> finite, all 7 points at mu
+    q = torch.zeros(1, 20, 3) + torch.tensor([0.0, 0.0, 1.0])
+    m = torch.zeros(1, 20, 3) + torch.tensor([0.0, 0.0, -1.0])
+    s, ok, _, _ = compute_sigma_points(q, m, 1.3)
+    assert ok.all() and torch.isfinite(s).all()
+    torch.testing.assert_close(s, q[:, :7])
+
+
+def test_transform_alpha_per_env_and_partial_reset():
+    rng = np.random.default_rng(4)
+    p, n = ellipsoid_clouds(rng, 6)
+    td = TensorDict({"points_c": torch.from_numpy(p), "normals_c": torch.from_numpy(n)}, [6])
+    t = SigmaPointTransform(alpha_key="alpha", uvd_key="uvd", seed=3)
+    out = t._reset(TensorDict({}, [6]), td.clone())
+    a0 = out["alpha"].clone()
+    assert ((a0 >= 1.0) & (a0 < 1.5)).all() and a0.unique().numel() == 6
+    out = t(td.clone())  # a step keeps alpha
+    torch.testing.assert_close(out["alpha"], a0)
+    mask = torch.tensor([False, True, False, False, True, False])
+    out = t._reset(TensorDict({"_reset": mask.unsqueeze(-1)}, [6]), td.clone())
+    assert torch.equal(out["alpha"][~mask], a0[~mask])
+    assert (out["alpha"][mask] != a0[mask]).all()
+    # sigma points use the stored alpha; uvd is their projection
+    ref, _, _, _ = compute_sigma_points(td["points_c"], td["normals_c"], out["alpha"])
+    torch.testing.assert_close(out["sigma_points"], ref)
+    s = out["sigma_points"]
+    torch.testing.assert_close(out["uvd"][..., 0], K.fx * s[..., 0] / s[..., 2] + K.cx)
+    torch.testing.assert_close(out["uvd"][..., 1], K.fy * s[..., 1] / s[..., 2] + K.cy)
+    torch.testing.assert_close(out["uvd"][..., 2], s[..., 2])
+
+
+def test_alpha_distribution_uniform():
+    t = SigmaPointTransform(alpha_key="alpha", seed=0)
+    td = TensorDict({"points_c": torch.zeros(20000, 12, 3), "normals_c": torch.zeros(20000, 12, 3)}, [20000])
+    a = t._reset(TensorDict({}, [20000]), td)["alpha"]
+    assert a.min() >= 1.0 and a.max() < 1.5
+    assert abs(a.mean().item() - 1.25) < 0.005
+    assert abs(a.std().item() - 0.5 / np.sqrt(12)) < 0.005
+
+
+def test_any_batch_shape():
+    rng = np.random.default_rng(5)
+    p, n = ellipsoid_clouds(rng, 6)
+    td = TensorDict({"points_c": torch.from_numpy(p).reshape(2, 3, -1, 3),
+                     "normals_c": torch.from_numpy(n).reshape(2, 3, -1, 3)}, [2, 3])
+    out = SigmaPointTransform()(td)
+    assert out["sigma_points"].shape == (2, 3, 7, 3) and out["sigma_valid"].shape == (2, 3)
+
+
+# ---------------------------------------------------------------------------- inside an env
+@pytest.mark.parametrize("batch_size", [(4,), (2, 3)])
+def test_in_transformed_env_specs_and_partial_resets(batch_size):
+    env = TransformedEnv(
+        DummyPointCloudEnv(batch_size=batch_size, episode_len=(3, 6), seed=1),
+        SigmaPointTransform(uvd_key="sigma_uvd", alpha_key="alpha", seed=2),
+    )
+    check_env_specs(env)
+    r = env.rollout(16, break_when_any_done=False)
+    done = r["next", "done"].squeeze(-1)
+    assert done.any()  # partial resets happened
+    alpha = r["alpha"]
+    # alpha is constant inside an episode and redrawn after each reset
+    same = alpha[..., 1:] == alpha[..., :-1]
+    assert torch.equal(same, ~done[..., :-1])
+    # the values written equal the pure function on the same inputs
+    ref, valid, _, _ = compute_sigma_points(r["points_c"], r["normals_c"], alpha)
+    torch.testing.assert_close(r["sigma_points"], ref)
+    assert torch.equal(r["sigma_valid"], valid)
+    assert valid.float().mean() > 0.5
