@@ -5,6 +5,7 @@ the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -114,7 +115,9 @@ class PPO:
             loss_critic_type=cfg.loss_critic_type, normalize_advantage=cfg.normalize_advantage,
             clip_value=cfg.clip_value,
         )
-        self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False)
+        self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False,
+                       deactivate_vmap=self.recurrent)
+        self.rollout_policy = getattr(parts, "rollout_policy", None) or self.actor
         self.lr = cfg.lr
         params = list(self.loss.parameters())
         self.optim = torch.optim.Adam(params, lr=self.lr)
@@ -170,12 +173,20 @@ class PPO:
         for group in self.optim.param_groups:
             group["lr"] = lr
 
+    def _recurrent_mode(self):
+        from torchrl.modules import set_recurrent_mode
+
+        return set_recurrent_mode(True) if self.recurrent else contextlib.nullcontext()
+
     def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active here (train mode) and
+        off during collection; the observation statistics are updated after the epochs, so the
+        first epoch's ratio starts at 1."""
         cfg = self.cfg
-        if self.normalizer is not None:
-            self.normalizer.update(batch)
-        with torch.no_grad():
+        self.loss.eval()
+        with torch.no_grad(), self._recurrent_mode():
             self.gae(batch)
+        self.loss.train()
         data = batch if self.recurrent else batch.reshape(-1)
         self.buffer.empty()
         self.buffer.extend(data)
@@ -184,7 +195,8 @@ class PPO:
         for _ in range(cfg.epochs):
             for _ in range(len(self.buffer) // self.minibatch):
                 mb = self.buffer.sample()
-                out = self.loss(mb)
+                with self._recurrent_mode():
+                    out = self.loss(mb)
                 total = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
                     total = total + out["loss_entropy"]
@@ -204,6 +216,9 @@ class PPO:
                         sums[key] = sums.get(key, 0.0) + out[key].detach().float().mean()
                 sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach()
                 count += 1
+        if self.normalizer is not None:
+            self.normalizer.update(batch)
+        self.loss.eval()
         logs = {k: v / max(count, 1) for k, v in sums.items()}
         logs["advantage_std"] = batch["advantage"].std()
         logs["value_target_mean"] = batch["value_target"].mean()
@@ -215,12 +230,17 @@ class PPO:
         ``on_iteration(ppo, logs)`` is called after each iteration (for videos, evaluation)."""
         cfg = self.cfg
         collector = Collector(
-            self.env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1,
+            self.env, self.rollout_policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
             device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
+            auto_register_policy_transforms=False,  # siglona appends the policy's primers itself
         )
         import json
         import sys
 
+        self.loss.eval()  # collection without dropout
+        if self.iteration == 0 and self.normalizer is not None:
+            # Seed the observation statistics from the initial states.
+            self.normalizer.update(self.env.reset())
         bar = None
         metrics = open(self.run_dir / "metrics.jsonl", "a")
         if self.progress and sys.stderr.isatty():

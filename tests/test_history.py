@@ -28,10 +28,6 @@ def window_values(x):
     return x[..., 0].numpy()  # [*B, len] (all features equal)
 
 
-def expected_sliding(c, offsets, pad, first):
-    return [c - o if c - o >= 0 else (first if pad == "first" else 0.0) for o in offsets]
-
-
 def expected_strided(c, s, L, pad, first, f=lambda k: float(k)):
     """The documented long window of long_mode="strided", with frame values f(step)."""
     padv = first if pad == "first" else 0.0
@@ -56,8 +52,6 @@ def test_sliding_windows_hold_the_documented_frames(pad):
         short = window_values(out["sigma_short"])[0]
         long = window_values(out["sigma_long"])[0]
         first = 100.0
-        want_s = [100.0 + v if v != 0.0 or c - o == 0 else v
-                  for v, o in zip(expected_sliding(c, [4, 3, 2, 1, 0], "zero", 0), [4, 3, 2, 1, 0])]
         want_s = [100.0 + (c - o) if c - o >= 0 else (first if pad == "first" else 0.0) for o in [4, 3, 2, 1, 0]]
         want_l = [100.0 + (c - o) if c - o >= 0 else (first if pad == "first" else 0.0) for o in [9, 6, 3, 0]]
         np.testing.assert_array_equal(short, want_s)
@@ -117,10 +111,13 @@ def test_partial_reset_of_one_env_leaves_others_untouched():
             np.testing.assert_array_equal(window_values(o_got["sigma_long"])[1], [0, 0, -7.0])
         for key in ("sigma_short", "sigma_long"):
             assert torch.equal(o_got[key][~mask], o_ref[key][~mask])
-    # env 1, 6 steps after its reset at step 5 (its counter is 6 at step 11)
+        if c == 7:  # env 1's counter is 2: frames of counters -1 (pad), 0 (-7), 1, 2
+            np.testing.assert_array_equal(window_values(o_got["sigma_short"])[1], [0.0, -7.0, 60.0, 70.0])
+            np.testing.assert_array_equal(window_values(o_got["sigma_long"])[1], [0.0, -7.0, 70.0])
+            np.testing.assert_array_equal(window_values(o_ref["sigma_short"])[1], [40.0, 50.0, 60.0, 70.0])
+    # env 1 at step 11 (counter 6): the window is full again, the same frames as without the reset
     np.testing.assert_array_equal(window_values(o_got["sigma_short"])[1], [80.0, 90.0, 100.0, 110.0])
     np.testing.assert_array_equal(window_values(o_got["sigma_long"])[1], [70.0, 90.0, 110.0])
-    np.testing.assert_array_equal(window_values(o_ref["sigma_long"])[1], [70.0, 90.0, 110.0])
     got_first = HistoryStack(short_len=4, long_len=3, long_stride=2, pad="first")
     got_first._reset(TensorDict({}, [B]), td([0.0] * B))
     got_first(td([1.0, 1.0, 1.0]))

@@ -38,6 +38,21 @@ is an error):
 ``obs_keys.critic`` are extra (privileged) keys the critic concatenates to its input; for
 ``flat`` they *are* the critic input (``critic_obs`` holds everything the critic sees) unless
 the list is empty, in which case the critic reads the actor's ``flat`` keys.
+
+Using the parts in PPO:
+
+- ``ClipPPOLoss(parts.actor, parts.critic)`` finds ``"action"`` and ``"action_log_prob"`` (the
+  torchrl 0.14 default log-prob key, not ``"sample_log_prob"``) from the actor.
+- ``parts.normalizer.update(batch)`` changes the policy: the stored log-probs were taken
+  with the old statistics, so call it *after* the epochs of an iteration (before the next
+  collection); called before the loss, the first-epoch ratio is no longer 1.
+- Checkpoints: the statistics are buffers of both ``actor`` and ``critic`` state dicts.
+- TCN dropout (table 6: 0.1) is active in ``train()`` mode only: collect in ``eval()`` or
+  accept dropout noise in the ratio.
+- ``gru``: add ``parts.primers`` to the env, collect with ``parts.rollout_policy``, run the
+  loss *and* GAE under ``torchrl.modules.set_recurrent_mode(True)`` on ``[num_envs, T]``
+  sequences (minibatches of whole env rows), and build GAE with ``deactivate_vmap=True``
+  (the recurrent critic cannot be vmapped over root / next).
 """
 
 from __future__ import annotations
