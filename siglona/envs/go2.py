@@ -56,8 +56,9 @@ def restitution_to_damping_ratio(e: torch.Tensor) -> torch.Tensor:
     For a linear spring-damper, e = exp(-zeta pi / sqrt(1 - zeta^2)), so
     zeta = -ln e / sqrt(pi^2 + ln^2 e); e = 0 maps to critical damping (zeta = 1).
     """
-    log_e = torch.log(e.clamp_min(1e-6))
-    return (-log_e / torch.sqrt(torch.pi**2 + log_e**2)).clamp(max=1.0)
+    log_e = torch.log(e.clamp_min(1e-12))
+    zeta = -log_e / torch.sqrt(torch.pi**2 + log_e**2)
+    return torch.where(e <= 0, torch.ones_like(zeta), zeta)
 
 
 class Go2:

@@ -192,6 +192,10 @@ class WarpSim:
             self.ctrl.copy_(torch.where(m, ctrl, self.ctrl))
         self._run("forward")
 
+    def forward(self):
+        """Recompute derived quantities (kinematics, contacts) for the current qpos / qvel."""
+        self._run("forward")
+
     def diverged(self) -> torch.Tensor:
         """Worlds whose state is non-finite or exploding (bool [nworld]); computed on device."""
         bad = ~torch.isfinite(self.qpos).all(-1) | ~torch.isfinite(self.qvel).all(-1)

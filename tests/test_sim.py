@@ -1,0 +1,148 @@
+"""WarpSim on Warp's CPU device against MuJoCo's C engine."""
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from siglona.envs.go2 import restitution_to_damping_ratio
+from siglona.envs.robot import FOOT_GEOMS, JOINT_NAMES, RobotConfig, build_go2_model
+from siglona.envs.sim import SimConfig, WarpSim
+
+pytestmark = pytest.mark.needs_go2
+
+
+@pytest.fixture(scope="module")
+def converged_model():
+    # A converged solver makes both engines solve the same problem to float32 precision.
+    m = build_go2_model(RobotConfig())
+    m.opt.iterations, m.opt.ls_iterations, m.opt.tolerance = 50, 50, 1e-10
+    return m
+
+
+@pytest.fixture(scope="module")
+def sim(converged_model):
+    return WarpSim(converged_model, SimConfig(nworld=3, device="cpu", decimation=4))
+
+
+def _controls(m, k):
+    return np.asarray(m.key_ctrl[0]) + 0.3 * np.sin(0.1 * k + np.arange(12))
+
+
+def test_model_edits():
+    m = build_go2_model(RobotConfig())
+    assert m.opt.timestep == pytest.approx(0.005)
+    # actuators in joint order with kp 30, kd 0.75 and the model's 24 Nm limits
+    for i, name in enumerate(JOINT_NAMES):
+        assert m.actuator_trnid[i, 0] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+    np.testing.assert_allclose(m.actuator_gainprm[:, 0], 30.0)
+    np.testing.assert_allclose(m.actuator_biasprm[:, 1:3], np.tile([-30.0, -0.75], (12, 1)))
+    np.testing.assert_allclose(m.actuator_forcerange, np.tile([-24.0, 24.0], (12, 1)))
+    # gripper centre and camera pose of the facts sheet
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "gripper_center")
+    np.testing.assert_allclose(m.site_pos[site], [0.41, 0.0, -0.07])
+    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "ego")
+    np.testing.assert_allclose(m.cam_pos[cam], [0.305, 0.017, 0.128])
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, m.cam_quat[cam])
+    forward = -R.reshape(3, 3)[:, 2]  # MuJoCo cameras look along -z
+    np.testing.assert_allclose(forward, [np.cos(np.radians(33)), 0, -np.sin(np.radians(33))], atol=1e-9)
+    # no visual meshes for training; robot geoms never collide with each other
+    assert m.nmesh == 0
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    robot = [g for g in range(m.ngeom) if g != floor and m.geom_conaffinity[g]]
+    assert all(m.geom_contype[g] == 0 for g in robot)
+
+
+def test_warp_cpu_matches_mujoco_c(converged_model, sim):
+    m = converged_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    sim.reset(torch.ones(3, dtype=torch.bool), sim.init_qpos.expand(3, -1), torch.zeros(3, m.nv),
+              sim.init_ctrl.expand(3, -1))
+    worst = 0.0
+    for k in range(100):
+        ctrl = _controls(m, k)
+        sim.ctrl.copy_(torch.tensor(ctrl, dtype=torch.float32).expand(3, 12))
+        d.ctrl[:] = ctrl
+        sim.step()
+        for _ in range(4):
+            mujoco.mj_step(m, d)
+        worst = max(worst, float(np.abs(sim.qpos.numpy() - d.qpos).max()))
+    assert worst < 1e-3, worst
+    # and the robot did move: the comparison is not between two resting states
+    assert np.abs(d.qpos[7:] - m.key_qpos[0, 7:]).max() > 0.1
+
+
+def test_masked_reset_and_divergence(sim):
+    sim.qvel[1, 0] = float("nan")
+    bad = sim.diverged()
+    assert bad.tolist() == [False, True, False]
+    before = sim.qpos.clone()
+    qpos = sim.init_qpos.expand(3, -1).clone()
+    qpos[:, 0] = 5.0
+    sim.reset(torch.tensor([False, True, False]), qpos, torch.zeros(3, sim.mjm.nv))
+    assert torch.equal(sim.qpos[0], before[0]) and torch.equal(sim.qpos[2], before[2])
+    assert sim.qpos[1, 0] == 5.0 and not sim.diverged().any()
+
+
+def test_per_world_friction_matches_mujoco_c(converged_model):
+    """World 1 gets another friction; each world must match a C model with that friction."""
+    m = converged_model
+    sim = WarpSim(m, SimConfig(nworld=2, device="cpu", decimation=4))
+    mu = torch.tensor([1.0, 0.05])
+    fr = sim.default_model_fields["geom_friction"].clone()
+    fr[:, :, 0] = mu.unsqueeze(-1)
+    sim.randomize(torch.ones(2, dtype=torch.bool), geom_friction=fr)
+    init = sim.init_qpos.expand(2, -1).clone()
+    init[:, 2] = 0.30
+    qvel = torch.zeros(2, m.nv)
+    qvel[:, 0] = 1.0  # sliding start
+    sim.reset(torch.ones(2, dtype=torch.bool), init, qvel, sim.init_ctrl.expand(2, -1))
+    finals = []
+    for w in range(2):
+        mc = build_go2_model(RobotConfig())
+        mc.opt.iterations, mc.opt.ls_iterations, mc.opt.tolerance = 50, 50, 1e-10
+        mc.geom_friction[:, 0] = float(mu[w])
+        d = mujoco.MjData(mc)
+        mujoco.mj_resetDataKeyframe(mc, d, 0)
+        d.qpos[:] = init[w].numpy()
+        d.qvel[:] = qvel[w].numpy()
+        for _ in range(40 * 4):
+            mujoco.mj_step(mc, d)
+        finals.append(d.qpos.copy())
+    for _ in range(40):
+        sim.step()
+    np.testing.assert_allclose(sim.qpos.numpy(), np.stack(finals), atol=2e-3)
+    assert abs(finals[0][0] - finals[1][0]) > 0.05  # friction made a difference
+
+
+def test_contacts_match_mujoco_c(converged_model, sim):
+    m = converged_model
+    feet = torch.tensor([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in FOOT_GEOMS])
+    qpos = sim.init_qpos.expand(3, -1).clone()
+    qpos[:, 2] = torch.tensor([0.42, 2.0, 0.42])  # world 1 is still in the air after 0.5 s
+    sim.reset(torch.ones(3, dtype=torch.bool), qpos, torch.zeros(3, m.nv), sim.init_ctrl.expand(3, -1))
+    for _ in range(25):
+        sim.step()
+    assert not sim.diverged().any()
+    sim.forward()  # contacts of the current state, as mj_forward computes them below
+    flags = sim.geom_contacts(feet)
+    for w in range(3):
+        d = mujoco.MjData(m)
+        d.qpos[:] = sim.qpos[w].numpy()
+        d.qvel[:] = sim.qvel[w].numpy()
+        mujoco.mj_forward(m, d)
+        touching = {int(g) for c in d.contact[: d.ncon] for g in (c.geom1, c.geom2)}
+        expect = [int(g) in touching for g in feet]
+        assert flags[w].tolist() == expect, (w, flags[w], expect)
+    assert flags[0].all() and not flags[1].any()
+
+
+def test_restitution_mapping():
+    e = torch.tensor([0.0, 0.1, 0.5, 0.9])
+    zeta = restitution_to_damping_ratio(e)
+    # closed form: a damped oscillator returns with e = exp(-zeta pi / sqrt(1 - zeta^2))
+    back = torch.exp(-zeta * np.pi / torch.sqrt(1 - zeta**2))
+    np.testing.assert_allclose(back[1:].numpy(), e[1:].numpy(), rtol=1e-5)
+    assert zeta[0] == 1.0 and (zeta[1:] < 1).all()
