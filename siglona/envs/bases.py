@@ -57,7 +57,7 @@ class ControlledGo2:
         self.last_joint_action.masked_fill_(mask.unsqueeze(-1), 0.0)
         zero = torch.zeros(self.num_envs, 4, device=self.device)
         frame = self.proprio.frame(zero, self.last_joint_action, gen)
-        self.proprio.push(frame, mask)  # refills the history of the reset worlds only
+        self.proprio.refill(frame, mask)  # the other worlds keep their history
 
     def apply_commands(self, cmd: torch.Tensor):
         frame = self.proprio.frame(cmd, self.last_joint_action, self.noise_gen)

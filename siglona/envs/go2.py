@@ -316,11 +316,14 @@ class ProprioHistory:
             frame = frame + scale * (2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1)
         return torch.nan_to_num(frame, nan=0.0, posinf=0.0, neginf=0.0)
 
-    def push(self, frame: torch.Tensor, reset: torch.Tensor | None = None) -> torch.Tensor:
-        """Append a frame; worlds in ``reset`` are refilled with it. Returns the flat history."""
-        rolled = torch.cat([self.buffer[:, 1:], frame.unsqueeze(1)], 1)
-        if reset is not None:
-            filled = frame.unsqueeze(1).expand_as(self.buffer)
-            rolled = torch.where(reset.view(-1, 1, 1), filled, rolled)
-        self.buffer.copy_(rolled)
+    def push(self, frame: torch.Tensor) -> torch.Tensor:
+        """Append a frame for every world (oldest dropped); returns the flat history."""
+        self.buffer.copy_(torch.cat([self.buffer[:, 1:], frame.unsqueeze(1)], 1))
+        return self.buffer.flatten(1)
+
+    def refill(self, frame: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Fill the whole history of the worlds in ``mask`` with ``frame`` (episode start); the
+        other worlds keep theirs untouched. Returns the flat history."""
+        filled = frame.unsqueeze(1).expand_as(self.buffer)
+        self.buffer.copy_(torch.where(mask.view(-1, 1, 1), filled, self.buffer))
         return self.buffer.flatten(1)

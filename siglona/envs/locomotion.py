@@ -250,9 +250,11 @@ class LocomotionEnv(EnvBase):
         return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
 
     def _observe(self, contacts, reset: torch.Tensor | None) -> dict:
+        """Observations; at a (partial) reset only the worlds in ``reset`` restart their history."""
         frame = self.proprio.frame(self.commands, self.last_action, self.gen)
+        hist = self.proprio.push(frame) if reset is None else self.proprio.refill(frame, reset)
         return {
-            "policy_obs": self.proprio.push(frame, reset).clone(),
+            "policy_obs": hist.clone(),
             "critic_obs": self._critic_obs(contacts),
             "commands": self.commands.clone(),
         }

@@ -1,0 +1,81 @@
+"""The locomotion task (trains the low-level controller) on Warp's CPU device."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from siglona.envs.go2 import PROPRIO_FRAME
+from siglona.envs.locomotion import REWARD_TERMS, LocomotionConfig, LocomotionEnv
+
+pytestmark = pytest.mark.needs_go2
+
+
+@pytest.fixture(scope="module")
+def env():
+    return LocomotionEnv(LocomotionConfig(num_envs=4, device="cpu"), seed=0)
+
+
+def test_specs(env):
+    check_env_specs(env)
+
+
+def test_history_and_partial_reset(env):
+    td = env.reset()
+    h = env.cfg.proprio.history
+    for _ in range(3):
+        prev = td["policy_obs"].view(4, h, PROPRIO_FRAME)
+        td = env.step(td.set("action", 0.1 * torch.randn(4, 12)))["next"]
+        cur = td["policy_obs"].view(4, h, PROPRIO_FRAME)
+        # the window slides by one frame, newest last
+        torch.testing.assert_close(cur[:, :-1], prev[:, 1:])
+        # the newest frame holds the action just applied
+        torch.testing.assert_close(cur[:, -1, -12:], env.last_action)
+    before = td["policy_obs"].clone()
+    mask = torch.tensor([False, True, False, False])
+    # as step_and_maybe_reset does: the current data plus the partial-reset mask
+    out = env.reset(td.clone().set("_reset", mask.unsqueeze(-1)))
+    after = out["policy_obs"].view(4, h, PROPRIO_FRAME)
+    # untouched worlds keep their observation; the reset world starts a constant history
+    torch.testing.assert_close(out["policy_obs"][~mask], before[~mask])
+    torch.testing.assert_close(after[1], after[1, :1].expand(h, -1))
+    assert env.step_count[1] == 0 and (env.step_count[~mask] == 3).all()
+    assert after[1, -1, -12:].abs().sum() == 0  # last action cleared
+
+
+def test_reward_terms_closed_form(env):
+    env.reset()
+    env.commands.zero_()
+    env.commands[:, 0] = 0.5
+    s = {"v_heading": torch.tensor([[0.5, 0.0], [0.0, 0.0], [0.5, 0.5], [1.0, 0.0]]),
+         "yaw_rate": torch.zeros(4), "pitch": torch.zeros(4)}
+    expect = [math.exp(-d / env.cfg.tracking_sigma) for d in (0.0, 0.25, 0.25, 0.25)]
+    torch.testing.assert_close(REWARD_TERMS["tracking_lin_vel"](env, s), torch.tensor(expect))
+    env.commands[:, 3] = 0.2
+    s["pitch"] = torch.tensor([0.2, 0.0, 0.3, 0.2])
+    expect = [math.exp(-d**2 / env.cfg.pitch_sigma) for d in (0.0, 0.2, 0.1, 0.0)]
+    torch.testing.assert_close(REWARD_TERMS["tracking_pitch"](env, s), torch.tensor(expect))
+    # joint-limit term: distance outside the soft limits
+    lo, hi = env.soft_limits.unbind(-1)
+    q = env.robot.joint_pos
+    q.copy_((lo + hi) / 2)
+    q[0, 0] = hi[0] + 0.1
+    torch.testing.assert_close(REWARD_TERMS["joint_limits"](env, s)[0], torch.tensor(0.1), atol=1e-5, rtol=0)
+    assert REWARD_TERMS["joint_limits"](env, s)[1] == 0
+
+
+def test_fall_terminates(env):
+    td = env.reset()
+    # tip every world over: upside-down base
+    env.robot.sim.qpos[:, 3:7] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    out = env.step(td.set("action", torch.zeros(4, 12)))["next"]
+    assert out["terminated"].all() and out["done"].all()
+
+
+def test_bad_config_is_one_clear_error():
+    with pytest.raises(KeyError, match="tracking_foo"):
+        LocomotionConfig(num_envs=2, device="cpu", rewards={"tracking_foo": 1.0})
+    with pytest.raises(ValueError, match="num_envs"):
+        LocomotionConfig(num_envs=0, device="cpu")
