@@ -101,6 +101,7 @@ class PPO:
         self.cfg = cfg
         self.logger = logger
         self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         self.get_extra_state = get_extra_state
         self.set_extra_state = set_extra_state
         self.progress = progress

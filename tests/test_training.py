@@ -1,0 +1,138 @@
+"""The PPO trainer and the train.py entry point, end to end on the CPU."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from siglona.config import ConfigError
+from siglona.modules import build_policy
+from siglona.ppo import PPO, PPOConfig, load_checkpoint
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+class PointMass(EnvBase):
+    """Batched 2-D point mass: x' = x + 0.1 a, reward -|x'|^2, 20-step episodes."""
+
+    batch_locked = True
+
+    def __init__(self, n=64, seed=0):
+        super().__init__(device="cpu", batch_size=torch.Size([n]))
+        self.n = n
+        self.observation_spec = Composite(policy_obs=Unbounded((n, 2)), critic_obs=Unbounded((n, 2)), shape=(n,))
+        self.action_spec = Unbounded((n, 2))
+        self.reward_spec = Unbounded((n, 1))
+        self.done_spec = Composite(done=Categorical(2, (n, 1), dtype=torch.bool),
+                                   terminated=Categorical(2, (n, 1), dtype=torch.bool),
+                                   truncated=Categorical(2, (n, 1), dtype=torch.bool), shape=(n,))
+        self.x = torch.zeros(n, 2)
+        self.t = torch.zeros(n, dtype=torch.long)
+        self.set_seed(seed)
+
+    def _set_seed(self, seed):
+        self.g = torch.Generator().manual_seed(seed)
+
+    def _obs(self, **kw):
+        return TensorDict({"policy_obs": self.x.clone(), "critic_obs": self.x.clone(), **kw}, batch_size=[self.n])
+
+    def _reset(self, td):
+        mask = td["_reset"].view(-1) if td is not None and "_reset" in td.keys() else torch.ones(self.n, dtype=torch.bool)
+        self.x[mask] = 2 * torch.rand(int(mask.sum()), 2, generator=self.g) - 1
+        self.t[mask] = 0
+        f = torch.zeros(self.n, 1, dtype=torch.bool)
+        return self._obs(done=f, terminated=f.clone(), truncated=f.clone())
+
+    def _step(self, td):
+        self.x = self.x + 0.1 * td["action"].clamp(-3, 3)
+        self.t += 1
+        trunc = (self.t >= 20).unsqueeze(-1)
+        return self._obs(reward=-(self.x**2).sum(-1, keepdim=True), done=trunc,
+                         terminated=torch.zeros_like(trunc), truncated=trunc)
+
+
+def test_ppo_improves_on_a_point_mass(tmp_path):
+    torch.manual_seed(0)
+    env = PointMass()
+    policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
+              "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
+    cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
+                    max_iterations=25, save_every=1000)
+    rewards = []
+    ppo = PPO(env, parts, cfg, run_dir=tmp_path, progress=False)
+    ppo.train(on_iteration=lambda p, logs: rewards.append(logs["reward_step_mean"]))
+    # a random policy scores about -0.8 per step here; a good one drives x to 0 within a few steps
+    assert sum(rewards[:3]) / 3 < -0.5
+    assert sum(rewards[-3:]) / 3 > 0.5 * sum(rewards[:3]) / 3
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["iteration"] == 25 and state["frames"] == 25 * 64 * 20
+    # resuming continues the count
+    ppo2 = PPO(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
+               PPOConfig(**{**cfg.__dict__, "max_iterations": 27}), run_dir=tmp_path / "b", progress=False)
+    ppo2.load_state_dict(state)
+    ppo2.train()
+    assert load_checkpoint(tmp_path / "b" / "checkpoint.pt")["iteration"] == 27
+
+
+def _cfg(overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(Exception, match="experiment/nope"):
+        _cfg(["+experiment=nope"])
+    from siglona.config import from_dict
+    from siglona.envs.locomotion import LocomotionConfig
+
+    with pytest.raises(ConfigError, match=r"task\.commands\.vx"):
+        from_dict(LocomotionConfig, {"commands": {"vx": [0, 1]}}, "task")
+    with pytest.raises(ConfigError, match="steps_per_env"):
+        from_dict(PPOConfig, {"steps_per_env": -8}, "algo")
+    for exp in ("siglona", "no_hint", "no_asc", "no_tcn", "enc_mlp", "enc_gru", "no_bs_noise"):
+        cfg = _cfg([f"+experiment={exp}"])
+        assert cfg.run_name == exp
+
+
+@pytest.fixture(scope="module")
+def controller_run(tmp_path_factory):
+    from siglona.runner import train
+
+    out = tmp_path_factory.mktemp("loco")
+    cfg = _cfg(["task=locomotion", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
+                "algo.max_iterations=2", "logger.backends=[csv]"])
+    train(cfg, out)
+    return out
+
+
+@pytest.mark.needs_go2
+def test_locomotion_run_writes_checkpoint_and_controller(controller_run):
+    state = torch.load(controller_run / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == 2 and state["frames"] == 2 * 8 * 4
+    from siglona.envs.controller import load_controller
+
+    ctrl = load_controller(controller_run / "controller.pt")
+    assert ctrl.obs_size == 5 * 46 and ctrl(torch.zeros(3, ctrl.obs_size)).shape == (3, 12)
+    assert json.loads((controller_run / "config.json").read_text())["task"]["name"] == "locomotion"
+    lines = (controller_run / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and "loss_objective" in json.loads(lines[-1])
+
+
+@pytest.mark.needs_go2
+@pytest.mark.parametrize("experiment", ["siglona", "enc_gru"])
+def test_siglona_pipeline_trains_end_to_end(controller_run, tmp_path, experiment):
+    from siglona.runner import train
+
+    cfg = _cfg([f"+experiment={experiment}", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
+                "algo.max_iterations=1", "logger.backends=[csv]", f"task.controller={controller_run / 'controller.pt'}",
+                "task.objects.variants=2"])
+    logs = train(cfg, tmp_path)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == 1 and "asc" in state["extra"]
+    assert "env/asc/p_near" in logs
