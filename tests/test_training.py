@@ -136,3 +136,66 @@ def test_siglona_pipeline_trains_end_to_end(controller_run, tmp_path, experiment
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 1 and "asc" in state["extra"]
     assert "env/asc/p_near" in logs
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+@pytest.mark.parametrize("experiment,expected", [
+    ("no_hint", {"task.reward.use_hint": False}),
+    ("no_asc", {"task.asc.enabled": False}),
+    ("no_tcn", {"policy.encoder": "none"}),
+    ("enc_mlp", {"policy.encoder": "mlp"}),
+    ("enc_gru", {"policy.encoder": "gru"}),
+    ("no_bs_noise", {"perception.blind_spot.enabled": False}),
+])
+def test_each_experiment_differs_from_siglona_only_where_intended(experiment, expected):
+    from omegaconf import OmegaConf
+
+    base = _flat(OmegaConf.to_container(_cfg(["+experiment=siglona"]), resolve=False))
+    other = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}"]), resolve=False))
+    diff = {k: other.get(k) for k in set(base) | set(other) if base.get(k) != other.get(k)}
+    diff.pop("run_name")
+    assert diff == expected
+
+
+def test_resume_restores_weights_and_counters_exactly(tmp_path):
+    env = PointMass(n=16)
+    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [16], "critic_hidden": [16],
+              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    cfg = PPOConfig(steps_per_env=4, max_iterations=3, save_every=1000)
+    ppo = PPO(env, build_policy(policy, env.action_spec, observation_spec=env.observation_spec), cfg,
+              run_dir=tmp_path, progress=False)
+    ppo.train()
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    fresh = PPO(PointMass(n=16), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
+                cfg, run_dir=tmp_path / "r", progress=False)
+    fresh.load_state_dict(state)
+    assert (fresh.iteration, fresh.frames) == (3, 3 * 16 * 4)
+    for (k, a), (_, b) in zip(ppo.actor.state_dict().items(), fresh.actor.state_dict().items()):
+        assert torch.equal(a, b), k
+    for (k, a), (_, b) in zip(ppo.critic.state_dict().items(), fresh.critic.state_dict().items()):
+        assert torch.equal(a, b), k
+    assert fresh.optim.state_dict()["state"].keys() == ppo.optim.state_dict()["state"].keys()
+
+
+def test_wandb_and_csv_loggers_offline(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    from siglona.loggers import LoggerConfig, MultiLogger
+
+    lg = MultiLogger(LoggerConfig(backends=["csv", "wandb"]), "t", tmp_path, config={"a": 1})
+    lg.log_scalar("loss", 1.5, step=3)
+    lg.close()
+    assert len(lg.loggers) == 2
+    assert list((tmp_path / "csv").rglob("loss.csv"))
+    assert list(tmp_path.rglob("*.wandb"))
