@@ -134,6 +134,7 @@ class PPO:
         )
         self.iteration = 0
         self.frames = 0
+        self.meta: dict = {}  # strings saved with every checkpoint (resolved config, commit)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -144,6 +145,7 @@ class PPO:
             "iteration": self.iteration,
             "frames": self.frames,
             "lr": self.lr,
+            "meta": dict(self.meta),
         }
         if self.get_extra_state is not None:
             state["extra"] = self.get_extra_state()

@@ -81,6 +81,7 @@ def train(cfg, run_dir: str | Path):
     ppo = PPO(env, parts, algo, logger=logger, run_dir=run_dir,
               get_extra_state=getattr(base, "extra_state", None),
               set_extra_state=getattr(base, "load_extra_state", None))
+    ppo.meta = {"config": json.dumps(resolved), "commit": resolved["commit"]}
     if cfg.resume:
         ppo.load_state_dict(load_checkpoint(cfg.resume, map_location=device))
     env.set_seed(int(cfg.seed))

@@ -114,8 +114,8 @@ class LocoManipEnv(EnvBase):
 
     Keys written: ``"points_c"`` / ``"normals_c"`` [N, P, 3] (object surface in the camera frame,
     OpenCV axes), ``"T_world_cam"`` [N, 4, 4], ``"proprio"`` [N, 16] (projected gravity, base
-    linear and angular velocity, previous action, task one-hot; noisy), ``"critic_obs"`` [N, 30]
-    (noiseless proprio + privileged pose errors), ``"task_type"`` [N] (0 short, 1 long,
+    linear and angular velocity, previous action, task one-hot; noisy), ``"critic_obs"`` [N, 27]
+    (noiseless proprio + privileged pose errors, 27), ``"task_type"`` [N] (0 short, 1 long,
     2 release); ``"reward"``, ``"done"``, ``"terminated"``, ``"truncated"``, ``"success"``.
     Action ``"action"`` [N, 4] = [v_x, v_y, w_z, pitch], bounded at ``action_bound_scale`` times the
     clip of paper table 6; the env clips it and r_limit penalises the excess.
@@ -169,6 +169,7 @@ class LocoManipEnv(EnvBase):
         self.init_state = z(n, INIT_STATE_DIM)
         self.init_mode = z(n, dtype=torch.long)
         self.ep_terms = z(n, len(self.term_names))
+        self.fixed_objects: torch.Tensor | None = None
         self._stats = self._zero_stats()
         self._make_specs()
         self.set_seed(seed)
@@ -213,6 +214,8 @@ class LocoManipEnv(EnvBase):
         n, sp = self.cfg.num_envs, self.cfg.spawn
         release = self._rand(n) < sp.release_prob
         obj = self.bank.sample(release, self.gen)
+        if self.fixed_objects is not None:  # evaluation: one object per env, chosen by the caller
+            obj = self.fixed_objects
         x = sp.ahead[0] + (sp.ahead[1] - sp.ahead[0]) * self._rand(n)
         y = sp.aside[0] + (sp.aside[1] - sp.aside[0]) * self._rand(n)
         yaw = (2 * self._rand(n) - 1) * math.pi

@@ -106,14 +106,17 @@ class HistoryStack(PerceptionTransform):
         self.count = torch.zeros(batch, dtype=torch.long, device=device)
         self._short_off = torch.arange(self.short_len - 1, -1, -1, device=device)
         self._long_off = torch.arange(self.long_len - 1, -1, -1, device=device) * self.long_stride
+        # fresh dicts: a clone (which shares the old ones until it allocates) never aliases them
+        self._ring, self._first, self._long = {}, {}, {}
         for key, f in zip(self.in_keys, frames):
             ring = f.new_zeros((self.ring_len,) + f.shape)
             ring[0] = f
             self._ring[key] = ring
             self._first[key] = f.clone()
             if self.long_mode == "strided":
-                self._long[key] = self._pad_value(f).unsqueeze(-2).expand(*f.shape[:-1], self.long_len, f.shape[-1]).clone()
-                self._long[key][..., -1, :] = f
+                long = self._pad_value(f).unsqueeze(-2).expand(*f.shape[:-1], self.long_len, f.shape[-1]).clone()
+                long[..., -1, :] = f
+                self._long[key] = long
         self._mark_state(batch, device)
 
     def _pad_value(self, first):

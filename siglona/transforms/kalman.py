@@ -177,7 +177,9 @@ class KFUpsample(PerceptionTransform):
         return self.max_delay + 1
 
     def _diag6(self, a, b, dtype, device):
-        return torch.diag(torch.tensor([a] * 3 + [b] * 3, dtype=dtype, device=device))
+        d = torch.cat([torch.full((3,), a, dtype=dtype, device=device),
+                       torch.full((3,), b, dtype=dtype, device=device)])
+        return torch.diag(d)
 
     def _meas_cov(self, z):
         Z = z[..., 2].clamp_min(self.min_depth)

@@ -1,0 +1,19 @@
+# `python evaluate.py eval.checkpoints=[outputs/.../checkpoint.pt,...]`: paper table 1.
+# Perception at evaluation: perception=sim50 (training pipeline, default), kf5hz or raw5hz.
+defaults:
+  - config
+  - _self_
+
+run_name: eval
+eval:
+  checkpoints: []
+  objects: [cuboid, apple, sugar, sphere, conditioner, shampoo, basket, box]
+  runs: 3
+  trials: 100
+  seed: 0
+  deterministic: true
+  wandb_table: true
+
+hydra:
+  run:
+    dir: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}_${perception.mode}

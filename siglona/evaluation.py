@@ -1,0 +1,234 @@
+"""Paper table 1 for siglona checkpoints: runs x trials per object, success per the paper.
+
+One batched env holds every trial of a run (``trials`` worlds per object, each world's object fixed
+by the caller); a trial ends at its first episode end and succeeds if that end is a held success.
+Runs differ in their seed (robot and object poses, physics randomisation, perception noise).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TABLE1_OBJECTS = ("cuboid", "apple", "sugar", "sphere", "conditioner", "shampoo", "basket", "box")
+PAPER_TABLE1 = {
+    "SigLoMa": (96.3, 97.0, 96.0, 87.7, 83.3, 85.0, 95.3, 92.7),
+    "Enc-MLP": (96.7, 96.0, 95.3, 83.3, 79.3, 82.3, 91.0, 87.3),
+    "Enc-GRU": (82.7, 81.3, 83.3, 72.0, 67.7, 69.3, 82.3, 78.3),
+    "No TCN": (89.3, 88.0, 90.0, 82.0, 86.3, 83.3, 88.3, 84.3),
+    "No ASC": (78.0, 76.3, 77.7, 44.0, 39.3, 43.3, 77.0, 73.0),
+    "No Hint": (72.7, 71.3, 73.0, 16.0, 12.0, 14.3, 72.3, 68.3),
+}
+
+
+@dataclass
+class EvalConfig:
+    checkpoints: list = field(default_factory=list)
+    objects: list = field(default_factory=lambda: list(TABLE1_OBJECTS))
+    runs: int = 3
+    trials: int = 100
+    seed: int = 0
+    deterministic: bool = True
+    wandb_table: bool = True
+
+    def __post_init__(self):
+        if self.runs <= 0 or self.trials <= 0:
+            raise ValueError(f"eval.runs and eval.trials must be positive, got {self.runs}, {self.trials}")
+        if not self.objects:
+            raise ValueError("eval.objects is empty")
+
+
+@torch.no_grad()
+def run_trials(env, policy, objects_per_world: torch.Tensor, max_steps: int, deterministic: bool = True,
+               check_every: int = 50) -> torch.Tensor:
+    """Run one trial per world; returns success (bool [num_worlds]) of each world's first episode.
+
+    ``env`` writes ``"done"`` and ``"success"``; if its base env has ``fixed_objects``, the
+    worlds' objects are set from ``objects_per_world`` before the reset.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    base = getattr(env, "base_env", env)
+    if hasattr(base, "fixed_objects"):
+        base.fixed_objects = objects_per_world.to(base.device)
+    td = env.reset()
+    n = objects_per_world.shape[0]
+    finished = torch.zeros(n, dtype=torch.bool, device=env.device)
+    success = torch.zeros(n, dtype=torch.bool, device=env.device)
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    for t in range(max_steps + 1):
+        with set_exploration_type(mode):
+            td = policy(td)
+        step, td = env.step_and_maybe_reset(td)
+        done = step["next", "done"].reshape(n)
+        succ = step["next", "success"].reshape(n)
+        success |= done & succ & ~finished
+        finished |= done
+        if (t + 1) % check_every == 0 and bool(finished.all()):  # a sync every check_every steps
+            break
+    return success
+
+
+def summarize(successes: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Per object: success % of each run, mean and std over runs (population std, ddof 0)."""
+    out = {}
+    for name, s in successes.items():
+        rates = 100.0 * np.asarray(s, dtype=float).mean(axis=1)  # [runs]
+        out[name] = {"runs": rates.tolist(), "mean": float(rates.mean()), "std": float(rates.std())}
+    return out
+
+
+def format_table(rows: dict[str, dict[str, dict]], objects, paper: dict | None = None) -> str:
+    """Markdown table: one row per checkpoint (``mean ± std``), then the paper's rows if given."""
+    head = "| method | " + " | ".join(o.capitalize() for o in objects) + " | mean |"
+    sep = "|---|" + "---|" * (len(objects) + 1)
+    lines = [head, sep]
+    for name, res in rows.items():
+        cells = [f"{res[o]['mean']:.1f} ± {res[o]['std']:.1f}" if o in res else "–" for o in objects]
+        mean = np.mean([res[o]["mean"] for o in objects if o in res])
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {mean:.1f} |")
+    for name, vals in (paper or {}).items():
+        lines.append(f"| paper: {name} | " + " | ".join(f"{v:.1f}" for v in vals) + f" | {np.mean(vals):.1f} |")
+    return "\n".join(lines)
+
+
+def bar_chart(rows: dict[str, dict[str, dict]], objects, path: Path) -> bool:
+    """PNG bar chart of success per object and checkpoint; False (and nothing written) without
+    matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, ax = plt.subplots(figsize=(1.2 * len(objects) + 2, 3.5))
+    width = 0.8 / max(len(rows), 1)
+    x = np.arange(len(objects))
+    for i, (name, res) in enumerate(rows.items()):
+        means = [res[o]["mean"] for o in objects]
+        stds = [res[o]["std"] for o in objects]
+        ax.bar(x + i * width, means, width, yerr=stds, label=name, capsize=2)
+    ax.set_xticks(x + 0.4 - width / 2, [o.capitalize() for o in objects])
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def load_policy_from_checkpoint(path: str | Path, env, device):
+    """The actor of a training checkpoint, rebuilt from the config saved in it."""
+    from .modules import build_policy
+    from .ppo import load_checkpoint
+
+    state = load_checkpoint(path, map_location=device)
+    meta = state.get("meta", {})
+    if "config" not in meta:
+        raise ValueError(f"{path} holds no training config (meta.config); was it written by siglona.ppo?")
+    train_cfg = json.loads(meta["config"])
+    parts = build_policy(train_cfg["policy"], env.action_spec, observation_spec=env.observation_spec)
+    parts.actor.load_state_dict(state["actor"])
+    parts.critic.load_state_dict(state["critic"])  # the GRU rollout policy runs the critic's encoder
+    parts.actor.to(device).eval()
+    parts.critic.to(device).eval()
+    policy = parts.rollout_policy if parts.recurrent else parts.actor
+    return policy, parts, train_cfg, state
+
+
+def evaluate(cfg, run_dir: str | Path) -> dict:
+    """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
+    ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
+    from omegaconf import OmegaConf
+
+    from .config import from_dict, to_container
+    from .pipeline import make_siglona_env
+    from .runner import _resolve_device
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ecfg = from_dict(EvalConfig, cfg.eval, "eval")
+    if not ecfg.checkpoints:
+        raise ValueError("eval.checkpoints is empty: pass eval.checkpoints=[path/to/checkpoint.pt,...]")
+    device = _resolve_device(str(cfg.device))
+    objects = list(ecfg.objects)
+    n_obj = len(objects)
+    per_world = torch.arange(n_obj).repeat_interleave(ecfg.trials)
+    rows: dict[str, dict] = {}
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    bar = tqdm(total=len(ecfg.checkpoints) * ecfg.runs, unit="run") if tqdm else None
+    for ckpt in ecfg.checkpoints:
+        from .ppo import load_checkpoint
+
+        meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
+        if "config" not in meta:
+            raise ValueError(f"{ckpt} holds no training config (meta.config)")
+        tcfg = OmegaConf.create(json.loads(meta["config"]))
+        tcfg.device = device
+        tcfg.seed = ecfg.seed
+        tcfg.env.num_envs = n_obj * ecfg.trials
+        tcfg.perception = OmegaConf.create(to_container(cfg.perception))
+        tcfg.task.objects.names = objects
+        tcfg.task.objects.variants = 1
+        if cfg.task.objects.get("objects_dir"):
+            tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
+        tcfg.task.asc.enabled = False
+        env = make_siglona_env(tcfg, device)
+        policy, parts, train_cfg, _ = load_policy_from_checkpoint(ckpt, env, device)
+        for t in parts.make_primers() if parts.recurrent else []:
+            env.append_transform(t)
+        max_steps = env.base_env.max_steps
+        succ = {o: [] for o in objects}
+        for r in range(ecfg.runs):
+            env.set_seed(ecfg.seed + r)
+            s = run_trials(env, policy, per_world, max_steps, ecfg.deterministic).view(n_obj, ecfg.trials).cpu()
+            for i, o in enumerate(objects):
+                succ[o].append(s[i].numpy())
+            if bar is not None:
+                bar.update(1)
+        name = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
+        if name in rows:
+            name = f"{name} [{ckpt}]"
+        rows[name] = summarize({o: np.stack(v) for o, v in succ.items()})
+        del env
+    if bar is not None:
+        bar.close()
+    paper = {k: v for k, v in PAPER_TABLE1.items()} if objects == list(TABLE1_OBJECTS) else None
+    table = format_table(rows, objects, paper)
+    print(f"\nsuccess % over {ecfg.runs} x {ecfg.trials} trials per object, perception={cfg.perception.mode}\n")
+    print(table)
+    (run_dir / "table.md").write_text(table + "\n")
+    (run_dir / "results.json").write_text(json.dumps(
+        {"objects": objects, "runs": ecfg.runs, "trials": ecfg.trials, "perception": cfg.perception.mode,
+         "seed": ecfg.seed, "device": device, "checkpoints": list(map(str, ecfg.checkpoints)), "rows": rows},
+        indent=2))
+    if not bar_chart(rows, objects, run_dir / "table.png"):
+        import warnings
+
+        warnings.warn("matplotlib is not installed: no table.png")
+    if ecfg.wandb_table and "wandb" in cfg.logger.backends and cfg.logger.wandb_mode != "disabled":
+        try:
+            import wandb
+
+            run = wandb.init(project=cfg.logger.project, dir=str(run_dir), mode=cfg.logger.wandb_mode,
+                             job_type="eval", config={"eval": to_container(cfg.eval)})
+            tbl = wandb.Table(columns=["method"] + objects)
+            for name, res in rows.items():
+                tbl.add_data(name, *[res[o]["mean"] for o in objects])
+            run.log({"table1": tbl})
+            run.finish()
+        except Exception as err:  # pragma: no cover - wandb optional
+            import warnings
+
+            warnings.warn(f"wandb table not logged: {err}")
+    return rows
