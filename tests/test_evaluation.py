@@ -1,0 +1,88 @@
+"""Table-1 bookkeeping on a scripted env with known success, and the table printer."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from siglona.evaluation import PAPER_TABLE1, TABLE1_OBJECTS, format_table, run_trials, summarize
+
+
+class Scripted(EnvBase):
+    """World w with object o ends its first episode after 3 + o steps, successful iff o is even
+    or (for object 1) iff the world index is a multiple of 4; every later episode succeeds (and
+    must not count)."""
+
+    batch_locked = True
+
+    def __init__(self, n):
+        super().__init__(device="cpu", batch_size=torch.Size([n]))
+        self.n = n
+        self.fixed_objects = None
+        self.observation_spec = Composite(obs=Unbounded((n, 1)), success=Categorical(2, (n, 1), dtype=torch.bool), shape=(n,))
+        self.action_spec = Unbounded((n, 1))
+        self.reward_spec = Unbounded((n, 1))
+        self.done_spec = Composite(done=Categorical(2, (n, 1), dtype=torch.bool),
+                                   terminated=Categorical(2, (n, 1), dtype=torch.bool), shape=(n,))
+        self.t = torch.zeros(n, dtype=torch.long)
+        self.episode = torch.zeros(n, dtype=torch.long)
+
+    def _set_seed(self, seed):
+        pass
+
+    def _reset(self, td):
+        if td is not None and "_reset" in td.keys():  # a partial reset starts a later episode
+            mask = td["_reset"].view(-1)
+            self.episode += mask.long()
+        else:  # a full reset starts the trials afresh
+            mask = torch.ones(self.n, dtype=torch.bool)
+            self.episode.zero_()
+        self.t[mask] = 0
+        f = torch.zeros(self.n, 1, dtype=torch.bool)
+        return TensorDict({"obs": torch.zeros(self.n, 1), "success": f, "done": f.clone(),
+                           "terminated": f.clone()}, batch_size=[self.n])
+
+    def _step(self, td):
+        self.t += 1
+        o = self.fixed_objects
+        end = self.t >= 3 + o
+        first = (o % 2 == 0) | ((o == 1) & (torch.arange(self.n) % 4 == 0))
+        succ = end & torch.where(self.episode == 0, first, torch.ones_like(first))
+        d = end.unsqueeze(-1)
+        return TensorDict({"obs": self.t.float().unsqueeze(-1), "reward": torch.zeros(self.n, 1),
+                           "success": succ.unsqueeze(-1), "done": d, "terminated": d.clone()}, batch_size=[self.n])
+
+
+def test_bookkeeping_runs_by_trials():
+    objects, runs, trials = 4, 3, 100
+    env = Scripted(objects * trials)
+    per_world = torch.arange(objects).repeat_interleave(trials)
+    policy = lambda td: td.set("action", torch.zeros(td.batch_size[0], 1))  # noqa: E731
+    succ = {}
+    for r in range(runs):
+        s = run_trials(env, policy, per_world, max_steps=20, check_every=5).view(objects, trials)
+        for i in range(objects):
+            succ.setdefault(f"o{i}", []).append(s[i].numpy())
+    res = summarize({k: np.stack(v) for k, v in succ.items()})
+    assert res["o0"]["mean"] == 100.0 and res["o2"]["mean"] == 100.0 and res["o3"]["mean"] == 0.0
+    # object 1: worlds 100..199, those with index % 4 == 0 succeed -> 25 %, in every run
+    assert res["o1"]["runs"] == [25.0, 25.0, 25.0] and res["o1"]["std"] == 0.0
+
+
+def test_summary_mean_and_std():
+    s = {"a": np.array([[1, 1, 0, 0], [1, 0, 0, 0], [1, 1, 1, 0]], dtype=bool)}
+    r = summarize(s)["a"]
+    assert r["runs"] == [50.0, 25.0, 75.0]
+    assert r["mean"] == pytest.approx(50.0) and r["std"] == pytest.approx(np.std([50, 25, 75]))
+
+
+def test_table_printer_fixture():
+    rows = {"siglona (seed 0)": {o: {"mean": 90.0 + i, "std": 1.5} for i, o in enumerate(TABLE1_OBJECTS)}}
+    table = format_table(rows, TABLE1_OBJECTS, PAPER_TABLE1)
+    lines = table.splitlines()
+    assert lines[0] == "| method | Cuboid | Apple | Sugar | Sphere | Conditioner | Shampoo | Basket | Box | mean |"
+    assert lines[2] == ("| siglona (seed 0) | 90.0 ± 1.5 | 91.0 ± 1.5 | 92.0 ± 1.5 | 93.0 ± 1.5 | 94.0 ± 1.5 | "
+                        "95.0 ± 1.5 | 96.0 ± 1.5 | 97.0 ± 1.5 | 93.5 |")
+    assert lines[3].startswith("| paper: SigLoMa | 96.3 | 97.0 |") and len(lines) == 3 + len(PAPER_TABLE1)
