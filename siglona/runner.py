@@ -51,6 +51,37 @@ def make_env(cfg, device: str):
     raise ConfigError(f"task.name={name!r} is unknown; choose locomotion or siglona")
 
 
+def _video_callback(cfg, lcfg, logger, parts, device):
+    """Every ``logger.video_every`` iterations, roll the current actor in a one-world copy of the
+    SigLoMa env and log the ego view (Sigma Points drawn) and a third-person view."""
+    if lcfg.video_every <= 0 or str(cfg.task.name) != "siglona":
+        return None
+    state = {}
+
+    def callback(ppo, logs):
+        if ppo.iteration % lcfg.video_every:
+            return
+        from omegaconf import OmegaConf
+
+        from .pipeline import make_siglona_env
+        from .render import record_rollout
+
+        if "env" not in state:
+            vcfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+            vcfg.env.num_envs = 1
+            state["env"] = make_siglona_env(vcfg, device)
+            for t in parts.make_primers() if parts.recurrent else []:
+                state["env"].append_transform(t)
+        policy = parts.rollout_policy if parts.recurrent else parts.actor
+        video = record_rollout(state["env"], policy)
+        if video is None:
+            return
+        for name, frames in video.items():
+            logger.log_video(f"video/{name}", torch.from_numpy(frames).unsqueeze(0), step=ppo.frames)
+
+    return callback
+
+
 def train(cfg, run_dir: str | Path):
     """Train with PPO as configured; returns the final logs."""
     from omegaconf import OmegaConf
@@ -86,7 +117,7 @@ def train(cfg, run_dir: str | Path):
         ppo.load_state_dict(load_checkpoint(cfg.resume, map_location=device))
     env.set_seed(int(cfg.seed))
     try:
-        logs = ppo.train()
+        logs = ppo.train(on_iteration=_video_callback(cfg, lcfg, logger, parts, device))
     finally:
         logger.close()
     if str(cfg.task.name) == "locomotion":

@@ -163,3 +163,20 @@ class DummyPointCloudEnv(EnvBase):
 
     def _set_seed(self, seed: int | None):
         self.rng.manual_seed(0 if seed is None else int(seed))
+
+
+# ---------------------------------------------------------------------------- CUDA helpers
+requires_cuda = __import__("pytest").mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+class no_host_sync:
+    """Context manager: any CUDA host synchronisation inside raises (torch sync debug mode)."""
+
+    def __enter__(self):
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        return self
+
+    def __exit__(self, *exc):
+        torch.cuda.set_sync_debug_mode(0)
+        return False

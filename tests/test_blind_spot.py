@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from _dummy_env import DummyPointCloudEnv
+from _dummy_env import DummyPointCloudEnv, no_host_sync, requires_cuda
 from siglona.transforms import BlindSpotDrift, SigmaPointTransform
 
 
@@ -230,3 +230,25 @@ def test_in_transformed_env_carry_matches_numpy():
                 checked += 1
     assert checked > 10
     assert torch.equal(r["blind"], ~r["sigma_valid"])
+
+
+@requires_cuda
+def test_cuda_matches_cpu_without_host_sync():
+    rng = np.random.default_rng(7)
+    steps, B = VALID.shape
+    T = random_poses(rng, steps, B)
+    pts = rng.normal(size=(steps, B, 7, 3))
+    pts[~VALID] = 0.0
+    ref = run_sequence(BlindSpotDrift(enabled=False), pts, VALID, T)
+    for enabled in (False, True):
+        t = BlindSpotDrift(enabled=enabled, blind_key="blind", seen_key="seen")
+        t._reset(TensorDict({}, [B], device="cuda"), obs(pts[0], VALID[0], T[0]).to("cuda"))
+        outs = [None]
+        with no_host_sync():
+            for s in range(1, steps):
+                outs.append(t(obs(pts[s], VALID[s], T[s]).to("cuda"))["sigma_points"])
+            mask = torch.ones(B, dtype=torch.bool, device="cuda")
+            t._reset(TensorDict({"_reset": mask}, [B], device="cuda"), obs(pts[0], VALID[0], T[0]).to("cuda"))
+        if not enabled:
+            for s in range(1, steps):
+                torch.testing.assert_close(outs[s].cpu(), ref[s]["sigma_points"], atol=1e-4, rtol=1e-4)

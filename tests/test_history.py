@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from _dummy_env import DummyPointCloudEnv
+from _dummy_env import DummyPointCloudEnv, no_host_sync, requires_cuda
 from siglona.transforms import HistoryStack, SigmaPointTransform
 
 
@@ -155,3 +155,29 @@ def test_in_transformed_env_against_rollout_stream(mode):
             else:
                 want = np.stack(expected_strided(c, s, L, "first", ep[0], f=pick))
             np.testing.assert_array_equal(long[b, t], want)
+
+
+@requires_cuda
+@pytest.mark.parametrize("mode", ["sliding", "strided"])
+def test_cuda_matches_cpu_without_host_sync(mode):
+    kw = dict(short_len=3, long_len=3, long_stride=2, long_mode=mode, pad="first")
+    cpu, gpu = HistoryStack(**kw), HistoryStack(**kw)
+    cpu._reset(TensorDict({}, [2]), td([0.0, 0.5]))
+    gpu._reset(TensorDict({}, [2], device="cuda"), td([0.0, 0.5]).to("cuda"))
+    mask = torch.tensor([True, False], device="cuda")
+    with no_host_sync():
+        outs = [gpu(td([float(c), c + 0.5]).to("cuda")) for c in range(1, 9)]
+        gpu._reset(TensorDict({"_reset": mask}, [2], device="cuda"), td([9.0, 9.5]).to("cuda"))
+    for c, o in zip(range(1, 9), outs):
+        r = cpu(td([float(c), c + 0.5]))
+        for key in ("sigma_short", "sigma_long"):
+            assert torch.equal(o[key].cpu(), r[key])
+
+
+def test_clone_does_not_share_state():
+    h = HistoryStack(short_len=2, long_len=2, long_stride=1)
+    h._reset(TensorDict({}, [1]), td([1.0]))
+    c = h.clone()
+    c._reset(TensorDict({}, [1]), td([5.0]))
+    out = h(td([2.0]))
+    np.testing.assert_array_equal(window_values(out["sigma_short"])[0], [1.0, 2.0])

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from _dummy_env import DummyPointCloudEnv
+from _dummy_env import DummyPointCloudEnv, no_host_sync, requires_cuda
 from siglona.transforms import HistoryStack, KFUpsample, LowRateMeasurement, SigmaPointTransform
 
 FX, FY = 227.38, 227.25
@@ -233,3 +233,23 @@ def test_pipeline_in_transformed_env():
     assert got.any()
     err = (r["sigma_points"] - r["sigma_meas"]).norm(dim=-1)[got]
     assert err.max() < 0.5
+
+
+@requires_cuda
+def test_cuda_matches_cpu_without_host_sync():
+    rng = np.random.default_rng(8)
+    D, steps = 3, 16
+    B = D + 1
+    T, z, valid = scenario(rng, steps, B, p_meas=0.4)
+    age = np.tile(np.arange(B), (steps, 1))
+    ref = run_kf(KFUpsample(max_delay=D), z, valid, age, T)
+    kf = KFUpsample(max_delay=D)
+    kf._reset(TensorDict({}, [B], device="cuda"), td_of(z[0], valid[0], age[0], T[0]).to("cuda"))
+    outs = [None]
+    with no_host_sync():
+        for s in range(1, steps):
+            outs.append(kf(td_of(z[s], valid[s], age[s], T[s]).to("cuda"))["sigma_points"])
+        mask = torch.tensor([True, False, True, False], device="cuda")
+        kf._reset(TensorDict({"_reset": mask}, [B], device="cuda"), td_of(z[0], valid[0], age[0], T[0]).to("cuda"))
+    for s in range(1, steps):
+        np.testing.assert_allclose(outs[s].cpu().double().numpy(), ref[s][0], atol=5e-4)

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from _dummy_env import DummyPointCloudEnv
+from _dummy_env import DummyPointCloudEnv, no_host_sync, requires_cuda
 from siglona.transforms import (
     BlindSpotDrift,
     HistoryStack,
@@ -273,3 +273,45 @@ def test_noise_and_low_rate_in_transformed_env(hold):
     assert torch.isfinite(r["sigma_short"]).all() and torch.isfinite(r["sigma_long"]).all()
     if hold:
         assert (r["sigma_age"] <= 2 + 3 - 1).all()
+
+
+@requires_cuda
+def test_cuda_without_host_sync():
+    E, steps = 64, 12
+    g = torch.Generator().manual_seed(14)
+    frames = [sigma_like(E, g) for _ in range(steps)]
+    valids = [torch.rand(E, generator=g) < 0.8 for _ in range(steps)]
+    ref = run(SigmaPointNoise(**{**QUIET, "refresh_steps": (2, 2)}), frames, valids)
+    ref_lr = run_lowrate(LowRateMeasurement(period=3, latency=2), frames, valids)
+    transforms = [SigmaPointNoise(**{**QUIET, "refresh_steps": (2, 2)}), SigmaPointNoise(seed=3),
+                  SigmaPointNoise(noise_per="episode"), LowRateMeasurement(period=3, latency=2),
+                  LowRateMeasurement(period=3, latency=2, hold=True, random_phase=True)]
+    for i, t in enumerate(transforms):
+        t._reset(TensorDict({}, [E], device="cuda"), td(frames[0], valids[0]).to("cuda"))
+        outs = [None]
+        with no_host_sync():
+            for s in range(1, steps):
+                outs.append(t(td(frames[s], valids[s]).to("cuda")))
+            mask = (torch.arange(E, device="cuda") % 3) == 0
+            t._reset(TensorDict({"_reset": mask}, [E], device="cuda"), td(frames[0], valids[0]).to("cuda"))
+        for s in range(1, steps):
+            if i == 0:
+                assert torch.equal(outs[s]["sigma_points"].cpu(), ref[s][0])
+            if i == 3:
+                assert torch.equal(outs[s]["sigma_meas"].cpu(), ref_lr[s][0])
+                assert torch.equal(outs[s]["sigma_meas_valid"].cpu(), ref_lr[s][1])
+
+
+@requires_cuda
+def test_full_chain_on_cuda_env():
+    env = TransformedEnv(
+        DummyPointCloudEnv(batch_size=(8,), episode_len=(3, 7), seed=6, device="cuda"),
+        Compose(SigmaPointTransform(seed=0), SigmaPointNoise(seed=1), BlindSpotDrift(seed=2),
+                LowRateMeasurement(in_keys=("sigma_points", "sigma_valid"), seed=3, period=3, latency=2),
+                KFUpsample(out_keys=("sigma_kf", "sigma_cov"), max_delay=2),
+                HistoryStack(in_keys=("sigma_points", "sigma_kf"),
+                             out_keys=("s_short", "s_long", "kf_short", "kf_long"))),
+    )
+    check_env_specs(env)
+    r = env.rollout(20, break_when_any_done=False)
+    assert r["s_long"].device.type == "cuda" and torch.isfinite(r["kf_long"]).all()

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from _dummy_env import DummyPointCloudEnv
+from _dummy_env import DummyPointCloudEnv, no_host_sync, requires_cuda
 from siglona.transforms import PinholeIntrinsics, SigmaPointTransform, compute_sigma_points, symmetric_eig3
 
 K = PinholeIntrinsics()
@@ -221,3 +221,22 @@ def test_in_transformed_env_specs_and_partial_resets(batch_size):
     torch.testing.assert_close(r["sigma_points"], ref)
     assert torch.equal(r["sigma_valid"], valid)
     assert valid.float().mean() > 0.5
+
+
+@requires_cuda
+def test_cuda_matches_cpu_without_host_sync():
+    rng = np.random.default_rng(6)
+    p, n = ellipsoid_clouds(rng, 32)
+    cpu = TensorDict({"points_c": torch.from_numpy(p), "normals_c": torch.from_numpy(n)}, [32])
+    dev = cpu.to("cuda")
+    t = SigmaPointTransform(uvd_key="uvd", alpha_range=(1.3, 1.3))
+    t._reset(TensorDict({}, [32], device="cuda"), dev.clone())
+    mask = torch.zeros(32, 1, dtype=torch.bool, device="cuda")
+    mask[3] = True
+    with no_host_sync():
+        out = t(dev.clone())
+        t._reset(TensorDict({"_reset": mask}, [32], device="cuda"), dev.clone())
+    ref = SigmaPointTransform(uvd_key="uvd", alpha_range=(1.3, 1.3))(cpu.clone())
+    assert out["sigma_points"].device.type == "cuda"
+    torch.testing.assert_close(out["sigma_points"].cpu(), ref["sigma_points"], atol=1e-4, rtol=1e-4)
+    assert torch.equal(out["sigma_valid"].cpu(), ref["sigma_valid"])

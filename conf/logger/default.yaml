@@ -3,4 +3,4 @@ backends: [csv, wandb]
 project: siglona
 wandb_mode: offline
 group: null
-video_every: 0
+video_every: 200   # iterations between rollout videos (siglona task); 0: never

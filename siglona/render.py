@@ -1,0 +1,139 @@
+"""Rollout videos: the ego camera with the Sigma Points drawn, and a third-person view.
+
+Rendering uses MuJoCo's renderer on the host (``MUJOCO_GL=egl`` headless). Where no GL backend
+exists, :func:`gl_available` says why once and callers skip the video.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+
+_GL_STATUS: tuple[bool, str] | None = None
+
+
+def gl_available() -> tuple[bool, str]:
+    """(ok, reason): whether MuJoCo can open an offscreen GL context here."""
+    global _GL_STATUS
+    if _GL_STATUS is None:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        try:
+            import mujoco
+
+            m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>")
+            r = mujoco.Renderer(m, 8, 8)
+            r.close()
+            _GL_STATUS = (True, f"MUJOCO_GL={os.environ['MUJOCO_GL']}")
+        except Exception as err:  # no libEGL / OSMesa / display
+            _GL_STATUS = (False, f"no OpenGL backend for MuJoCo (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {err}")
+    return _GL_STATUS
+
+
+def draw_points(img: np.ndarray, uv: np.ndarray, color=(255, 40, 40), radius: int = 2) -> np.ndarray:
+    """Draw filled squares at pixel coordinates ``uv`` [K, 2] (those inside the image)."""
+    h, w = img.shape[:2]
+    out = img.copy()
+    for u, v in np.round(uv).astype(int):
+        if 0 <= u < w and 0 <= v < h:
+            out[max(0, v - radius):v + radius + 1, max(0, u - radius):u + radius + 1] = color
+    return out
+
+
+class RolloutRenderer:
+    """Renders frames of one world from its state.
+
+    Args:
+        robot_cfg: the robot of the run (its camera gives the ego view's intrinsics).
+        width, height: third-person frame size (the ego view uses the camera's resolution).
+    """
+
+    def __init__(self, robot_cfg, width: int = 320, height: int = 240):
+        import dataclasses
+
+        import mujoco
+
+        from .envs.robot import build_go2_model
+
+        self.mujoco = mujoco
+        cfg = dataclasses.replace(robot_cfg, visual=True)
+        try:
+            self.model = build_go2_model(cfg)
+        except Exception:  # visual meshes missing: physics geometry is still drawable
+            self.model = build_go2_model(dataclasses.replace(robot_cfg, visual=False))
+        self.model.vis.global_.offwidth = max(width, cfg.camera.width)
+        self.model.vis.global_.offheight = max(height, cfg.camera.height)
+        self.data = mujoco.MjData(self.model)
+        cam = cfg.camera
+        self.cam = cam
+        self.ego = mujoco.Renderer(self.model, cam.height, cam.width)
+        self.third = mujoco.Renderer(self.model, height, width)
+
+    def _add_points(self, scene, points_w: np.ndarray, rgba, size: float = 0.006):
+        mj = self.mujoco
+        for p in points_w:
+            if scene.ngeom >= scene.maxgeom:
+                break
+            g = scene.geoms[scene.ngeom]
+            mj.mjv_initGeom(g, mj.mjtGeom.mjGEOM_SPHERE, np.array([size, 0, 0]), p.astype(np.float64),
+                            np.eye(3).flatten(), np.asarray(rgba, dtype=np.float32))
+            scene.ngeom += 1
+
+    def frame(self, qpos: np.ndarray, object_points_w: np.ndarray | None = None,
+              sigma_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(ego [H, W, 3], third-person [h, w, 3]) uint8 frames for one state."""
+        mj = self.mujoco
+        self.data.qpos[:] = qpos
+        mj.mj_forward(self.model, self.data)
+        self.ego.update_scene(self.data, camera="ego")
+        if object_points_w is not None:
+            self._add_points(self.ego.scene, object_points_w[::4], (0.9, 0.8, 0.2, 1.0))
+        ego = self.ego.render()
+        if sigma_c is not None:
+            z = np.clip(sigma_c[:, 2], 1e-3, None)
+            uv = np.stack([self.cam.fx * sigma_c[:, 0] / z + self.cam.cx, self.cam.fy * sigma_c[:, 1] / z + self.cam.cy], -1)
+            ego = draw_points(ego, uv[sigma_c[:, 2] > 1e-3])
+        self.third.update_scene(self.data, camera="third_person")
+        if object_points_w is not None:
+            self._add_points(self.third.scene, object_points_w[::4], (0.9, 0.8, 0.2, 1.0))
+        return ego, self.third.render()
+
+    def close(self):
+        self.ego.close()
+        self.third.close()
+
+
+def record_rollout(env, policy, steps: int = 150) -> dict[str, np.ndarray] | None:
+    """Roll ``policy`` on world 0 of a (transformed) LocoManipEnv and render it.
+
+    Returns ``{"ego": [T, 3, H, W], "third": [T, 3, h, w]}`` uint8 arrays (wandb's layout), or
+    None (with one warning) where MuJoCo has no GL backend.
+    """
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    ok, why = gl_available()
+    if not ok:
+        warnings.warn(f"rollout video skipped: {why}")
+        return None
+    base = getattr(env, "base_env", env)
+    go2 = getattr(base.base, "go2", None)
+    if go2 is None:
+        warnings.warn("rollout video skipped: the env has no simulated Go2 (base=ideal)")
+        return None
+    rr = RolloutRenderer(base.cfg.robot)
+    ego, third = [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        for _ in range(steps):
+            td = policy(td)
+            step, td = env.step_and_maybe_reset(td)
+            qpos = go2.sim.qpos[0].cpu().numpy().astype(np.float64)
+            pts = (base.obj_rot[0] @ base.bank.points[base.obj_idx[0]].T).T + base.obj_pos[0]
+            sigma = step["next", "sigma_points"][0].cpu().numpy() if "sigma_points" in step["next"].keys() else None
+            e, t = rr.frame(qpos, pts.cpu().numpy(), sigma)
+            ego.append(e.transpose(2, 0, 1))
+            third.append(t.transpose(2, 0, 1))
+    rr.close()
+    return {"ego": np.stack(ego), "third": np.stack(third)}
