@@ -59,12 +59,20 @@ def _video_callback(cfg, lcfg, logger, parts, device):
     state = {}
 
     def callback(ppo, logs):
-        if ppo.iteration % lcfg.video_every:
+        if ppo.iteration % lcfg.video_every or state.get("off"):
             return
         from omegaconf import OmegaConf
 
         from .pipeline import make_siglona_env
-        from .render import record_rollout
+        from .render import gl_available, record_rollout
+
+        ok, why = gl_available()
+        if not ok:
+            import warnings
+
+            warnings.warn(f"rollout videos off for this run: {why}")
+            state["off"] = True
+            return
 
         if "env" not in state:
             vcfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
