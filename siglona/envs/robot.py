@@ -179,7 +179,9 @@ def build_go2_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     camera = base.add_camera(name="ego", pos=list(cam.pos), quat=_mat_to_quat(r_mj).tolist())
     camera.resolution = [cam.width, cam.height]
     camera.focal_pixel = [cam.fx, cam.fy]
-    camera.principal_pixel = [cam.cx - cam.width / 2.0, cam.cy - cam.height / 2.0]
+    # MuJoCo measures the principal-point offset with the opposite sign of OpenCV's (cx - W/2):
+    # tests/test_render.py checks rendered pixels against the pinhole projection.
+    camera.principal_pixel = [cam.width / 2.0 - cam.cx, cam.height / 2.0 - cam.cy]
     camera.sensor_size = [cam.width, cam.height]  # in pixels: 1 unit per pixel
 
     world.add_camera(name="third_person", mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM,
