@@ -43,6 +43,7 @@ class PPOConfig:
     lr_max: float = 1.0e-2
     max_iterations: int = 10000
     max_minutes: float | None = None
+    deadline: float | None = None  # stop at this Unix time (a job's wall-clock limit)
     save_every: int = 100
     log_every: int = 1
     print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
@@ -292,6 +293,7 @@ class PPO:
                 if on_iteration is not None:
                     on_iteration(self, logs)
                 out_of_time = cfg.max_minutes is not None and (now - start) / 60.0 >= cfg.max_minutes
+                out_of_time |= cfg.deadline is not None and time.time() >= cfg.deadline
                 if self.iteration >= cfg.max_iterations or out_of_time:
                     break
         finally:

@@ -18,5 +18,6 @@ lr_min: 1.0e-5
 lr_max: 1.0e-2
 max_iterations: 10000
 max_minutes: null
+deadline: null      # Unix time at which to stop (wall-clock limit of a job)
 save_every: 100
 log_every: 1
