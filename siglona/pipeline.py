@@ -93,7 +93,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
         if pcfg.mode == "kf5hz":
             ts.append(KFUpsample(dt=dt, max_delay=mc.latency, intrinsics=K))
         else:
-            ts.append(_HeldMeasurementAsSigma())
+            ts.append(_held_measurement_as_sigma())
     hc = pcfg.history
     ts.append(HistoryStack(short_len=hc.short_len, long_len=hc.long_len, long_stride=hc.long_stride,
                            pad=hc.pad))
@@ -101,7 +101,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
     return ts
 
 
-def _HeldMeasurementAsSigma():
+def _held_measurement_as_sigma():
     """raw5hz: the held measurement is what the policy sees (renamed onto ``sigma_points``)."""
     from torchrl.envs import RenameTransform
 
