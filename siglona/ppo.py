@@ -136,6 +136,13 @@ class PPO:
         self.iteration = 0
         self.frames = 0
         self.meta: dict = {}  # strings saved with every checkpoint (resolved config, commit)
+        dist = torch.distributed
+        self.world_size = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+        self.rank = dist.get_rank() if self.world_size > 1 else 0
+        if self.world_size > 1:
+            # Same initial weights everywhere: rank 0's.
+            for t in list(self.loss.parameters()) + [b for b in self.loss.buffers()]:
+                dist.broadcast(t.data, src=0)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -164,6 +171,9 @@ class PPO:
             self.set_extra_state(state["extra"])
 
     def save(self, name: str = "checkpoint.pt", extra: dict | None = None) -> Path:
+        """Write a checkpoint (rank 0 only when distributed)."""
+        if self.rank != 0:
+            return self.run_dir / name
         state = self.state_dict()
         if extra:
             state.update(extra)
@@ -176,6 +186,19 @@ class PPO:
         self.lr = lr
         for group in self.optim.param_groups:
             group["lr"] = lr
+
+    def _allreduce_grads(self):
+        """Average the gradients over ranks in one flat all-reduce (DDP's result, explicitly)."""
+        params = [p for p in self.loss.parameters() if p.requires_grad]
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        torch.distributed.all_reduce(flat)
+        flat /= self.world_size
+        offset = 0
+        for p, g in zip(params, grads):
+            n = g.numel()
+            p.grad = flat[offset:offset + n].view_as(p).clone()
+            offset += n
 
     def _recurrent_mode(self):
         from torchrl.modules import set_recurrent_mode
@@ -206,10 +229,16 @@ class PPO:
                     total = total + out["loss_entropy"]
                 self.optim.zero_grad(set_to_none=True)
                 total.backward()
+                if self.world_size > 1:
+                    self._allreduce_grads()
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
                 self.optim.step()
                 if cfg.kl_adaptive and "kl_approx" in out.keys():
-                    kl = float(out["kl_approx"].detach())  # one sync per minibatch, not per env step
+                    kl_t = out["kl_approx"].detach().float().mean()
+                    if self.world_size > 1:  # every rank takes the same learning-rate decision
+                        torch.distributed.all_reduce(kl_t)
+                        kl_t = kl_t / self.world_size
+                    kl = float(kl_t)  # one sync per minibatch, not per env step
                     if kl > 2.0 * cfg.desired_kl:
                         self._set_lr(max(cfg.lr_min, self.lr / 1.5))
                     elif 0.0 < kl < 0.5 * cfg.desired_kl:
@@ -258,8 +287,10 @@ class PPO:
             for batch in collector:
                 t_collect = time.perf_counter()
                 train_logs = self._update(batch)
+                if self.world_size > 1 and hasattr(getattr(self.env, "base_env", self.env), "sync_distributed"):
+                    getattr(self.env, "base_env", self.env).sync_distributed()
                 self.iteration += 1
-                self.frames += batch.numel()
+                self.frames += batch.numel() * self.world_size
                 now = time.perf_counter()
                 if self.iteration % cfg.log_every == 0 or self.iteration >= cfg.max_iterations:
                     logs = {k: float(v) for k, v in train_logs.items()}  # one sync per iteration
@@ -268,8 +299,9 @@ class PPO:
                         logs.update({f"env/{k}": v for k, v in self.env.pop_stats().items()})
                     logs["lr"] = self.lr
                     logs["frames"] = self.frames
-                    logs["fps"] = batch.numel() / max(now - t_last, 1e-9)
-                    logs["fps_collect"] = batch.numel() / max(t_collect - t_last, 1e-9)
+                    n = batch.numel() * self.world_size  # env steps of all ranks
+                    logs["fps"] = n / max(now - t_last, 1e-9)
+                    logs["fps_collect"] = n / max(t_collect - t_last, 1e-9)
                     logs["time_s"] = now - start
                     if self.logger is not None:
                         for k, v in logs.items():

@@ -90,8 +90,28 @@ def _video_callback(cfg, lcfg, logger, parts, device):
     return callback
 
 
+def init_distributed(device: str) -> tuple[int, int, str]:
+    """(rank, world size, device of this rank). Under ``torchrun`` (WORLD_SIZE > 1) this joins the
+    process group (NCCL on CUDA, gloo on CPU) and gives each rank its own GPU."""
+    import os
+
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, device
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    rank, local = dist.get_rank(), int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        torch.cuda.set_device(local)
+        device = f"cuda:{local}"
+    return rank, world, device
+
+
 def train(cfg, run_dir: str | Path):
-    """Train with PPO as configured; returns the final logs."""
+    """Train with PPO as configured; returns the final logs. Under ``torchrun`` every rank
+    simulates ``env.num_envs`` worlds on its own GPU; rank 0 logs and checkpoints."""
     from omegaconf import OmegaConf
 
     from .loggers import LoggerConfig, MultiLogger
@@ -100,9 +120,14 @@ def train(cfg, run_dir: str | Path):
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    device = _resolve_device(str(cfg.device))
-    torch.manual_seed(int(cfg.seed))
+    rank, world, device = init_distributed(_resolve_device(str(cfg.device)))
+    seed = int(cfg.seed) + 1000 * rank  # ranks explore differently
+    torch.manual_seed(seed)
     algo = from_dict(PPOConfig, cfg.algo, "algo")
+    if world > 1:
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.merge(cfg, {"seed": seed})
     env = make_env(cfg, device)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in getattr(parts, "primers", []) or []:
@@ -112,23 +137,27 @@ def train(cfg, run_dir: str | Path):
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     resolved["commit"] = git_commit()
-    (run_dir / "config.json").write_text(json.dumps(resolved, indent=2))
+    if rank == 0:
+        (run_dir / "config.json").write_text(json.dumps(resolved, indent=2))
+    resolved["world_size"] = world
     lcfg = from_dict(LoggerConfig, cfg.logger, "logger")
-    logger = MultiLogger(lcfg, exp_name=str(cfg.run_name), run_dir=run_dir, config=resolved)
+    logger = MultiLogger(lcfg, exp_name=str(cfg.run_name), run_dir=run_dir, config=resolved) if rank == 0 else None
 
     base = getattr(env, "base_env", env)
-    ppo = PPO(env, parts, algo, logger=logger, run_dir=run_dir,
+    ppo = PPO(env, parts, algo, logger=logger, run_dir=run_dir, progress=rank == 0,
               get_extra_state=getattr(base, "extra_state", None),
               set_extra_state=getattr(base, "load_extra_state", None))
     ppo.meta = {"config": json.dumps(resolved), "commit": resolved["commit"]}
     if cfg.resume:
         ppo.load_state_dict(load_checkpoint(cfg.resume, map_location=device))
-    env.set_seed(int(cfg.seed))
+    env.set_seed(seed)
     try:
-        logs = ppo.train(on_iteration=_video_callback(cfg, lcfg, logger, parts, device))
+        video = _video_callback(cfg, lcfg, logger, parts, device) if rank == 0 else None
+        logs = ppo.train(on_iteration=video)
     finally:
-        logger.close()
-    if str(cfg.task.name) == "locomotion":
+        if logger is not None:
+            logger.close()
+    if str(cfg.task.name) == "locomotion" and rank == 0:
         from .envs.controller import save_controller
 
         save_controller(run_dir / "controller.pt", parts, cfg, commit=resolved["commit"],

@@ -433,6 +433,15 @@ class LocoManipEnv(EnvBase):
             out[f"reward/{name}"] = v / max(total, 1.0)
         return out
 
+    def sync_distributed(self):
+        """Average the curriculum's running success rate over ranks (each rank keeps its own
+        failure-replay store)."""
+        import torch.distributed as dist
+
+        rate = self.asc.success_rate.clone()
+        dist.all_reduce(rate)
+        self.asc.success_rate.copy_(rate / dist.get_world_size())
+
     def extra_state(self) -> dict:
         return {"asc": self.asc.state_dict()}
 

@@ -49,6 +49,12 @@ def _module_name(key: NestedKey) -> str:
     return "/".join(parts).replace(".", "_")
 
 
+def _distributed() -> bool:
+    import torch.distributed as dist
+
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
 class RunningMeanVar(nn.Module):
     """Running per-feature mean and (population) variance of a stream of batches.
 
@@ -110,6 +116,15 @@ class RunningMeanVar(nn.Module):
         if n_b == 0:
             return
         var_b, mean_b = torch.var_mean(x, dim=0, correction=0)
+        if _distributed():
+            # Batch moments of every rank merged, so all ranks keep identical statistics.
+            flat = torch.cat([x.new_tensor([float(n_b)]), mean_b.reshape(-1) * n_b,
+                              (var_b + mean_b.square()).reshape(-1) * n_b])
+            torch.distributed.all_reduce(flat)
+            k = mean_b.numel()
+            n_b = flat[0]
+            mean_b = (flat[1:1 + k] / n_b).reshape(mean_b.shape)
+            var_b = (flat[1 + k:] / n_b).reshape(var_b.shape) - mean_b.square()
         n_a = self.count.to(torch.float64)
         tot = n_a + n_b
         delta = mean_b - self.mean
@@ -117,7 +132,7 @@ class RunningMeanVar(nn.Module):
         m2 = self.var * n_a + var_b * n_b + delta.square() * (n_a * w_b)
         self.mean.add_(delta * w_b)
         self.var.copy_(m2 / tot)
-        self.count.add_(n_b)
+        self.count.add_(torch.as_tensor(n_b).round().to(torch.int64))
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """``(x - mean) / sqrt(var + eps)``, computed in ``x.dtype``; optional clamp."""
