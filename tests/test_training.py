@@ -199,3 +199,11 @@ def test_wandb_and_csv_loggers_offline(tmp_path, monkeypatch):
     assert len(lg.loggers) == 2
     assert list((tmp_path / "csv").rglob("loss.csv"))
     assert list(tmp_path.rglob("*.wandb"))
+
+
+def test_slurm_launcher_config_composes():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["hydra/launcher=slurm", "+experiment=siglona"], return_hydra_config=True)
+    assert cfg.hydra.launcher.gpus_per_node == 1
+    assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
