@@ -54,7 +54,7 @@ def bench_physics(nworld, device, steps):
     return _rate(sim.step, steps, nworld, device)
 
 
-def bench_task(task: str, nworld, device, steps, iterations, rows: set):
+def bench_task(task: str, nworld, device, steps, iterations, rows: set, controller=None):
     from .config import to_container
     from .modules import build_policy
     from .ppo import PPO, PPOConfig
@@ -63,6 +63,8 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set):
 
     over = [f"device={device}", f"env.num_envs={nworld}", "logger.backends=[csv]"]
     over += ["task=locomotion"] if task == "loco" else []
+    if task == "siglona" and controller:
+        over += [f"task.controller={controller}"]
     cfg = _compose(over)
     env = make_env(cfg, device)
     out = {}
@@ -115,6 +117,8 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--rows", nargs="+", default=list(ALL_ROWS), choices=ALL_ROWS)
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--controller", default=None, help="low-level controller file for the SigLoMa rows "
+                    "(default: the shipped one; throughput does not depend on its weights)")
     args = ap.parse_args(argv)
     cuda = torch.device(args.device).type == "cuda"
     nworlds = args.nworld or ([1024, 4096, 8192, 16384] if cuda else [16, 64])
@@ -129,7 +133,7 @@ def main(argv=None):
         for task in ("loco", "siglona"):
             if rows & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_tf"}:
                 try:
-                    r.update(bench_task(task, n, args.device, steps, args.iterations, rows))
+                    r.update(bench_task(task, n, args.device, steps, args.iterations, rows, args.controller))
                 except Exception as err:  # keep the table going; say what failed
                     r[f"{task}_error"] = f"{type(err).__name__}: {err}"
         results[n] = r
