@@ -253,3 +253,32 @@ def test_cuda_matches_cpu_without_host_sync():
         kf._reset(TensorDict({"_reset": mask}, [B], device="cuda"), td_of(z[0], valid[0], age[0], T[0]).to("cuda"))
     for s in range(1, steps):
         np.testing.assert_allclose(outs[s].cpu().double().numpy(), ref[s][0], atol=5e-4)
+
+
+def test_static_object_with_moving_camera_beats_raw_measurement_noise():
+    """A static object seen by a moving camera: the KF error is well below the measurement noise."""
+    B, steps, fx, fy = 64, 120, 227.38, 227.25
+    g = torch.Generator().manual_seed(0)
+    kf = KFUpsample(in_keys=("sigma_meas", "sigma_meas_valid", "T_world_cam"), dt=0.02)
+    # 7 static points about 1 m in front of the start pose (camera frame = world frame at t = 0)
+    p_w = torch.tensor([0.0, 0.05, 1.0]) + 0.05 * torch.randn(B, 7, 3, generator=g)
+    kf_sq, raw_sq = [], []
+    for t in range(steps):
+        yaw = 0.2 * np.sin(0.05 * t)
+        c, s = np.cos(yaw), np.sin(yaw)
+        T = torch.eye(4).repeat(B, 1, 1)
+        T[:, :3, :3] = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float32)
+        T[:, :3, 3] = torch.tensor([0.1 * np.sin(0.03 * t), 0.0, 0.002 * t])
+        R, tr = T[:, :3, :3], T[:, :3, 3]
+        p_c = torch.einsum("bji,bmj->bmi", R, p_w - tr.unsqueeze(1))  # R^T (p_w - t)
+        z = p_c[..., 2:3]
+        std = torch.cat([z / fx * 20.0, z / fy * 20.0, torch.full_like(z, 0.05)], -1)
+        meas = p_c + std * torch.randn(p_c.shape, generator=g)
+        td = kf(TensorDict({"sigma_meas": meas, "sigma_meas_valid": torch.ones(B, dtype=torch.bool),
+                            "T_world_cam": T}, [B]))
+        if t >= 40:
+            kf_sq.append((td["sigma_points"] - p_c).square().sum(-1).mean())
+            raw_sq.append((meas - p_c).square().sum(-1).mean())
+    kf_rms, raw_rms = torch.stack(kf_sq).mean().sqrt(), torch.stack(raw_sq).mean().sqrt()
+    print(f"KF RMS {kf_rms:.4f} m, raw {raw_rms:.4f} m")
+    assert kf_rms < 0.5 * raw_rms, (kf_rms, raw_rms)

@@ -152,12 +152,11 @@ def test_invalid_is_finite_zeros():
     assert not valid.any()
     assert torch.isfinite(sigma).all() and (sigma == 0).all()
     assert torch.isfinite(w).all()
-    # degenerate but valid: all visible points at one place -> finite, all 7 points at mu
+    # degenerate: all visible points at one place -> finite, not valid (no 2-D spread)
     q = torch.zeros(1, 20, 3) + torch.tensor([0.0, 0.0, 1.0])
     m = torch.zeros(1, 20, 3) + torch.tensor([0.0, 0.0, -1.0])
     s, ok, _, _ = compute_sigma_points(q, m, 1.3)
-    assert ok.all() and torch.isfinite(s).all()
-    torch.testing.assert_close(s, q[:, :7])
+    assert not ok.any() and torch.isfinite(s).all() and (s == 0).all()
 
 
 def test_transform_alpha_per_env_and_partial_reset():
@@ -240,3 +239,48 @@ def test_cuda_matches_cpu_without_host_sync():
     assert out["sigma_points"].device.type == "cuda"
     torch.testing.assert_close(out["sigma_points"].cpu(), ref["sigma_points"], atol=1e-4, rtol=1e-4)
     assert torch.equal(out["sigma_valid"].cpu(), ref["sigma_valid"])
+
+
+def _sphere_cloud(radius, center, n=4000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    nrm = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True)
+    return torch.tensor(center, dtype=torch.float64) + radius * nrm, nrm
+
+
+def test_sphere_seen_from_the_front_centres_s0_in_the_visible_cap():
+    r, d = 0.05, 1.0
+    pts, nrm = _sphere_cloud(r, [0.0, 0.0, d])
+    sigma, valid, visible, _ = compute_sigma_points(pts, nrm, 1.2)
+    assert valid
+    s0 = sigma[0]
+    # on the optical axis, between the cap's apex (d - r) and its base plane (d - r^2 / d)
+    assert abs(float(s0[0])) < 2e-3 and abs(float(s0[1])) < 2e-3
+    assert d - r <= float(s0[2]) <= d - r * r / d
+    # the visible set is exactly the cap facing the camera
+    cosang = ((pts - torch.tensor([0.0, 0, d], dtype=torch.float64)) / r * (-pts / pts.norm(dim=-1, keepdim=True))).sum(-1)
+    np.testing.assert_array_equal(visible.numpy(), (cosang > 0).numpy())
+
+
+@pytest.mark.parametrize("case", ["none", "one", "two", "collinear", "nan_normals", "coincident"])
+def test_degenerate_inputs_are_finite_and_invalid(case):
+    n = 50
+    pts = torch.zeros(n, 3)
+    pts[:, 2] = 1.0
+    nrm = torch.zeros(n, 3)
+    nrm[:, 2] = -1.0
+    if case == "none":
+        nrm[:, 2] = 1.0  # every point faces away
+    elif case in ("one", "two"):
+        nrm[:, 2] = 1.0
+        k = 1 if case == "one" else 2
+        nrm[:k, 2] = -1.0
+        pts[:k, 0] = torch.tensor([0.0, 0.01])[:k]
+    elif case == "collinear":
+        pts[:, 0] = torch.linspace(-0.1, 0.1, n)
+    elif case == "nan_normals":
+        nrm[:] = float("nan")
+        pts[:, 0] = torch.linspace(-0.1, 0.1, n)
+        pts[:, 1] = torch.linspace(0.1, -0.1, n) ** 2
+    sigma, valid, _, _ = compute_sigma_points(pts, nrm, 1.2)
+    assert not bool(valid) and torch.isfinite(sigma).all()

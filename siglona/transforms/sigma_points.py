@@ -24,6 +24,7 @@ def compute_sigma_points(
     intrinsics: PinholeIntrinsics | None = None,
     min_visible: int = 10,
     near: float = 1e-3,
+    min_spread: float = 1e-9,
 ):
     """Sigma Points of the visible part of a point cloud, batched and sync-free.
 
@@ -34,6 +35,8 @@ def compute_sigma_points(
         intrinsics: pinhole model, defaults to the FACTS.md camera.
         min_visible: fewer visible points than this makes the result invalid.
         near: a point must have ``z > near`` to be visible.
+        min_spread: the second-largest eigenvalue (m^2) must exceed this for a valid result
+            (collinear or coincident visible points are not valid).
 
     Visible set: back-face test ``n . p < 0`` AND the projection lies in the image
     (``0 <= u < W``, ``0 <= v < H``) AND ``z > near``. No occlusion test. Weights
@@ -72,6 +75,9 @@ def compute_sigma_points(
     d = p - mu.unsqueeze(-2)
     cov = (wn.unsqueeze(-1) * d).transpose(-1, -2) @ d  # [*B, 3, 3]
     evals, evecs = symmetric_eig3(cov)
+    # A cloud without a 2-D spread (all points on a line, or one point repeated) has no usable
+    # shape: not valid. Planar clouds (one face seen head-on) stay valid.
+    valid = valid & torch.isfinite(evals).all(-1) & (evals[..., 1] > min_spread)
     if not isinstance(alpha, torch.Tensor):
         alpha = torch.full(batch, float(alpha), dtype=p.dtype, device=p.device)
     axes = (alpha.to(p.dtype)[..., None, None] * evals.clamp_min(0.0).sqrt().unsqueeze(-2) * evecs)
