@@ -12,6 +12,7 @@ if "MENAGERIE_ROOT" not in os.environ and (_SHARED / "menagerie").is_dir():
 if "SIGLONA_OBJECTS" not in os.environ and (_SHARED / "objects").is_dir():
     os.environ["SIGLONA_OBJECTS"] = str(_SHARED / "objects")
 os.environ.setdefault("WANDB_MODE", "offline")
+os.environ.setdefault("MUJOCO_GL", "egl")  # before any test module imports mujoco
 torch.set_num_threads(1)
 
 
