@@ -283,13 +283,10 @@ class LocoManipEnv(EnvBase):
         return points_c, normals_c
 
     def _visible_count(self, points_c, normals_c) -> torch.Tensor:
-        fx, fy, cx, cy, w, h = self.intrinsics
-        z = points_c[..., 2]
-        zs = z.clamp_min(1e-3)
-        u = fx * points_c[..., 0] / zs + cx
-        v = fy * points_c[..., 1] / zs + cy
-        vis = ((normals_c * points_c).sum(-1) < 0) & (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        return vis.sum(-1)
+        """Points the camera sees (back-face test and image bounds, as SigmaPointTransform)."""
+        from ..transforms import visibility_weights
+
+        return visibility_weights(points_c, normals_c, self.intrinsics)[0].sum(-1)
 
     def _state(self):
         b = self.base

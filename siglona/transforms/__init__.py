@@ -20,6 +20,8 @@ from siglona.transforms.sigma_points import (
     SigmaPointTransform,
     compute_sigma_points,
     sigma_points_uvd,
+    visibility_weights,
+    weighted_sigma_points,
 )
 
 __all__ = [
@@ -34,5 +36,7 @@ __all__ = [
     "compute_sigma_points",
     "relative_pose",
     "sigma_points_uvd",
+    "visibility_weights",
+    "weighted_sigma_points",
     "symmetric_eig3",
 ]

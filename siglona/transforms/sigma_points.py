@@ -51,23 +51,34 @@ def compute_sigma_points(
         7 points ordered ``[mu, mu + a1, mu - a1, mu + a2, mu - a2, mu + a3, mu - a3]`` where
         ``a_k = alpha sqrt(lambda_k) e_k``. Invalid entries of ``sigma`` are exactly 0.
     """
+    visible, weights = visibility_weights(points_c, normals_c, intrinsics, near)
+    sigma, valid = weighted_sigma_points(points_c, weights, visible.sum(-1), alpha, min_visible, min_spread)
+    return sigma, valid, visible, weights
+
+
+def visibility_weights(points_c: torch.Tensor, normals_c: torch.Tensor, intrinsics=None, near: float = 1e-3):
+    """Visible set and solid-angle weights of a cloud (see :func:`compute_sigma_points`):
+    ``(visible [*B, N] bool, weights [*B, N])``."""
     K = as_intrinsics(intrinsics)
-    p = points_c
-    n = normals_c
-    batch = p.shape[:-2]
+    p, n = points_c, normals_c
     u, v, z = project_points(p, K, near)
     ndotp = (n * p).sum(-1)
-    visible = (
-        (ndotp < 0)
-        & (z > near)
-        & (u >= 0)
-        & (u < K.width)
-        & (v >= 0)
-        & (v < K.height)
-    )
+    visible = (ndotp < 0) & (z > near) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
     r = p.norm(dim=-1).clamp_min(near)
     weights = torch.where(visible, (-ndotp / (r * r * r)).clamp_min(0.0), torch.zeros_like(ndotp))
-    count = visible.sum(-1)
+    return visible, weights
+
+
+def weighted_sigma_points(points: torch.Tensor, weights: torch.Tensor, count: torch.Tensor,
+                          alpha: torch.Tensor | float, min_visible: int = 10, min_spread: float = 1e-9):
+    """The 7 Sigma Points of a weighted cloud ``points [*B, N, 3]`` with ``weights [*B, N]``
+    (zero weight = not part of the cloud) and ``count [*B]`` points in it; ``(sigma, valid)``.
+
+    Used with the solid-angle weights of :func:`visibility_weights` in simulation and with
+    uniform weights on back-projected depth pixels on the robot (pixel density already carries
+    the solid-angle weighting there)."""
+    p = points
+    batch = p.shape[:-2]
     valid = count >= min_visible
     total = weights.sum(-1, keepdim=True)
     wn = weights / total.clamp_min(torch.finfo(p.dtype).tiny)
@@ -89,7 +100,8 @@ def compute_sigma_points(
         dim=-2,
     )
     sigma = torch.where(valid[..., None, None], sigma, torch.zeros_like(sigma))
-    return sigma, valid, visible, weights
+    sigma = torch.nan_to_num(sigma, nan=0.0, posinf=0.0, neginf=0.0)
+    return sigma, valid
 
 
 def sigma_points_uvd(sigma: torch.Tensor, intrinsics: PinholeIntrinsics | None = None, near: float = 1e-3):
