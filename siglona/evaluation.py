@@ -232,3 +232,37 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
 
             warnings.warn(f"wandb table not logged: {err}")
     return rows
+
+
+def policy_specs(train_cfg: dict):
+    """Observation and action specs of a training config's env, without building the env
+    (for rebuilding a policy from a checkpoint)."""
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    task = train_cfg["task"]
+    if task["name"] == "locomotion":
+        n_obs = int(task["proprio"]["history"]) * 46
+        return (Composite(policy_obs=Unbounded((1, n_obs)), critic_obs=Unbounded((1, 60)), shape=(1,)),
+                Unbounded((1, 12)))
+    from .envs.loco_manip import CRITIC_SIZE, PROPRIO_SIZE
+
+    hist = train_cfg["perception"]["history"]
+    bound = torch.tensor(task["action_clip"], dtype=torch.float32) * float(task["action_bound_scale"])
+    obs = Composite(proprio=Unbounded((1, PROPRIO_SIZE)), critic_obs=Unbounded((1, CRITIC_SIZE)),
+                    sigma_short=Unbounded((1, int(hist["short_len"]), 21)),
+                    sigma_long=Unbounded((1, int(hist["long_len"]), 21)), shape=(1,))
+    return obs, Bounded(-bound.expand(1, 4), bound.expand(1, 4), (1, 4))
+
+
+def _actor_from_state(state: dict):
+    """The trained actor of a checkpoint (with its normaliser), on the CPU."""
+    from .modules import build_policy
+
+    meta = state.get("meta", {})
+    if "config" not in meta:
+        raise ValueError("the checkpoint holds no training config (meta.config)")
+    cfg = json.loads(meta["config"])
+    obs, act = policy_specs(cfg)
+    parts = build_policy(cfg["policy"], act, observation_spec=obs)
+    parts.actor.load_state_dict(state["actor"])
+    return parts.actor.eval()

@@ -137,3 +137,59 @@ def record_rollout(env, policy, steps: int = 150) -> dict[str, np.ndarray] | Non
             third.append(t.transpose(2, 0, 1))
     rr.close()
     return {"ego": np.stack(ego), "third": np.stack(third)}
+
+
+class EgoSceneRenderer:
+    """Depth and target segmentation from the Go2's ego camera, with one object in the scene.
+
+    The object (an :class:`siglona.objects.ObjectGeometry` with its mesh) is a non-colliding mesh
+    geom on a mocap body, so that its pose can be set per frame.
+    """
+
+    def __init__(self, robot_cfg, geometry):
+        import dataclasses
+
+        import mujoco
+
+        from .envs.robot import build_go2_spec
+
+        self.mujoco = mujoco
+        spec = build_go2_spec(dataclasses.replace(robot_cfg, visual=False))
+        mesh = geometry.mesh
+        spec.add_mesh(name="target", uservert=mesh.vertices.astype(float).flatten().tolist(),
+                      userface=mesh.faces.astype(int).flatten().tolist())
+        body = spec.worldbody.add_body(name="target", mocap=True)
+        body.add_geom(name="target", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="target",
+                      contype=0, conaffinity=0, rgba=[0.9, 0.6, 0.2, 1.0])
+        self.model = spec.compile()
+        cam = robot_cfg.camera
+        self.cam = cam
+        self.model.vis.global_.offwidth = max(640, cam.width)
+        self.model.vis.global_.offheight = max(480, cam.height)
+        self.data = mujoco.MjData(self.model)
+        self.geom_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "target")
+        self.renderer = mujoco.Renderer(self.model, cam.height, cam.width)
+
+    def render(self, qpos: np.ndarray, obj_pos: np.ndarray, obj_rot: np.ndarray):
+        """(depth [H, W] metres along the optical axis, mask [H, W] bool) for a robot state and an
+        object pose (position [3], rotation [3, 3], object -> world)."""
+        mj = self.mujoco
+        self.data.qpos[:] = qpos
+        self.data.mocap_pos[0] = obj_pos
+        quat = np.zeros(4)
+        mj.mju_mat2Quat(quat, np.ascontiguousarray(obj_rot, dtype=np.float64).reshape(9))
+        self.data.mocap_quat[0] = quat
+        mj.mj_forward(self.model, self.data)
+        r = self.renderer
+        r.update_scene(self.data, camera="ego")
+        r.enable_depth_rendering()
+        depth = r.render().copy()
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        seg = r.render().copy()
+        r.disable_segmentation_rendering()
+        mask = (seg[..., 0] == self.geom_id) & (seg[..., 1] == int(mj.mjtObj.mjOBJ_GEOM))
+        return depth, mask
+
+    def close(self):
+        self.renderer.close()
