@@ -1,0 +1,64 @@
+"""The perception modes of the pipeline produce the rates and delays they promise."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torchrl.envs.utils import check_env_specs
+
+from siglona.pipeline import make_siglona_env
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def _env(mode, extra=()):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["device=cpu", "env.num_envs=4", "task.base=ideal",
+                                            "task.objects.variants=1", f"perception={mode}", *extra])
+    return make_siglona_env(cfg, "cpu")
+
+
+@pytest.mark.parametrize("mode", ["sim50", "kf5hz", "raw5hz"])
+def test_specs_and_windows(mode):
+    env = _env(mode)
+    check_env_specs(env)
+    td = env.rollout(12, break_when_any_done=False)
+    assert td["next", "sigma_short"].shape == (4, 12, 5, 21)
+    assert td["next", "sigma_long"].shape == (4, 12, 10, 21)
+    assert "points_c" not in td.keys() and "points_c" not in td["next"].keys()  # raw clouds dropped
+
+
+def test_kf5hz_measures_at_5hz_with_200ms_latency():
+    env = _env("kf5hz", ["perception.measurement.random_phase=false"])
+    td = env.rollout(60, break_when_any_done=False)
+    valid = td["next", "sigma_meas_valid"]  # [4, 60]
+    age = td["next", "sigma_meas_age"]
+    # one detection every 10 steps (5 Hz at 50 Hz control), each 10 steps (200 ms) old on arrival
+    for w in range(4):
+        steps = torch.nonzero(valid[w]).flatten()
+        assert len(steps) >= 4
+        assert (steps.diff() == 10).all()
+        assert (age[w][valid[w]] == 10).all()
+    # the filter then runs at 50 Hz: its estimate changes every step once initialised
+    kf = td["next", "sigma_points"][0, 20:]
+    assert ((kf[1:] - kf[:-1]).abs().sum((-1, -2)) > 0).float().mean() > 0.9
+
+
+def test_raw5hz_holds_each_detection_until_the_next():
+    env = _env("raw5hz", ["perception.measurement.random_phase=false"])
+    td = env.rollout(60, break_when_any_done=False)
+    s = td["next", "sigma_points"][0]
+    changes = torch.nonzero((s[1:] - s[:-1]).abs().sum((-1, -2)) > 0).flatten() + 1
+    # the policy's Sigma Points change only when a new detection arrives, every 10 steps
+    assert len(changes) >= 4 and (changes.diff() % 10 == 0).all()
+
+
+def test_sim50_delay_is_at_most_50ms():
+    env = _env("sim50", ["perception.noise.scale_std=0", "perception.noise.rot_std=0",
+                         "perception.noise.drop_prob=0", "perception.noise.refresh_steps=[1,1]",
+                         "perception.blind_spot.enabled=false"])
+    noise = env.transform[1]
+    env.reset()
+    assert noise.max_delay_steps == 2  # U(0, 50 ms) rounded to 20 ms steps
+    assert 0 <= int(noise.delay_steps.min()) and int(noise.delay_steps.max()) <= 2
