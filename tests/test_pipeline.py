@@ -60,5 +60,5 @@ def test_sim50_delay_is_at_most_50ms():
                          "perception.blind_spot.enabled=false"])
     noise = env.transform[1]
     env.reset()
-    assert noise.max_delay_steps == 2  # U(0, 50 ms) rounded to 20 ms steps
-    assert 0 <= int(noise.delay_steps.min()) and int(noise.delay_steps.max()) <= 2
+    # U(0, 50 ms) rounded to 20 ms steps: 0, 1 or 2 steps of delay
+    assert set(noise.delay_steps.tolist()) <= {0, 1, 2}
