@@ -13,6 +13,7 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
 def _env(mode, extra=()):
+    torch.manual_seed(0)  # env.rollout's random actions
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=["device=cpu", "env.num_envs=4", "task.base=ideal",
                                             "task.objects.variants=1", f"perception={mode}", *extra])
