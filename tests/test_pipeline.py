@@ -39,7 +39,7 @@ def test_kf5hz_measures_at_5hz_with_200ms_latency():
     for w in range(4):
         steps = torch.nonzero(valid[w]).flatten()
         assert len(steps) >= 4
-        assert (steps.diff() == 10).all()
+        assert (steps.diff() % 10 == 0).all()  # (a detection of an unseen object is not valid)
         assert (age[w][valid[w]] == 10).all()
     # the filter then runs at 50 Hz: its estimate changes every step once initialised
     kf = td["next", "sigma_points"][0, 20:]
