@@ -246,11 +246,14 @@ def test_cuda_matches_cpu_without_host_sync():
     kf = KFUpsample(max_delay=D)
     kf._reset(TensorDict({}, [B], device="cuda"), td_of(z[0], valid[0], age[0], T[0]).to("cuda"))
     outs = [None]
+    # inputs are built before the no-sync block: a host-to-device copy of a list is itself a sync
+    mask = torch.tensor([True, False, True, False], device="cuda")
+    reset_in = TensorDict({"_reset": mask}, [B], device="cuda")
+    reset_out = td_of(z[0], valid[0], age[0], T[0]).to("cuda")
     with no_host_sync():
         for s in range(1, steps):
             outs.append(kf(td_of(z[s], valid[s], age[s], T[s]).to("cuda"))["sigma_points"])
-        mask = torch.tensor([True, False, True, False], device="cuda")
-        kf._reset(TensorDict({"_reset": mask}, [B], device="cuda"), td_of(z[0], valid[0], age[0], T[0]).to("cuda"))
+        kf._reset(reset_in, reset_out)
     for s in range(1, steps):
         np.testing.assert_allclose(outs[s].cpu().double().numpy(), ref[s][0], atol=5e-4)
 
