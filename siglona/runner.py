@@ -158,8 +158,14 @@ def train(cfg, run_dir: str | Path):
         if logger is not None:
             logger.close()
     if str(cfg.task.name) == "locomotion" and rank == 0:
-        from .envs.controller import save_controller
+        import shutil
+
+        from .envs.controller import TRAINED_CONTROLLER, save_controller
 
         save_controller(run_dir / "controller.pt", parts, cfg, commit=resolved["commit"],
                         iteration=ppo.iteration, frames=ppo.frames)
+        # The newest controller is also where task.controller=default looks next.
+        latest = Path.cwd() / TRAINED_CONTROLLER
+        latest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(run_dir / "controller.pt", latest)
     return logs

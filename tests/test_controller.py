@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from siglona.envs.controller import default_controller_path, load_controller
+from siglona.envs.controller import load_controller, shipped_controller_path
 from siglona.envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
 
 pytestmark = pytest.mark.needs_go2
@@ -16,12 +16,22 @@ def test_bad_controller_files_fail_clearly(tmp_path):
     torch.save({"hello": 1}, bad)
     with pytest.raises(ValueError, match="bad.pt"):
         load_controller(bad)
+    if not shipped_controller_path().is_file():
+        import os
+
+        cwd = os.getcwd()
+        os.chdir(tmp_path)
+        try:
+            with pytest.raises(FileNotFoundError, match="task=locomotion"):
+                load_controller("default")
+        finally:
+            os.chdir(cwd)
 
 
-@pytest.mark.skipif(not default_controller_path().is_file(), reason="no controller shipped yet")
+@pytest.mark.skipif(not shipped_controller_path().is_file(), reason="no controller shipped yet")
 @torch.no_grad()
 def test_shipped_controller_stands_and_walks_for_10_s():
-    ctrl = load_controller()
+    ctrl = load_controller(shipped_controller_path())
     cfg = LocomotionConfig(num_envs=4, device="cpu", episode_s=12.0, push_interval_s=1e9,
                            commands=CommandConfig(resample_s=(1e6, 1e6)))
     env = LocomotionEnv(cfg, seed=3)

@@ -104,10 +104,18 @@ def test_config_errors_name_the_key():
 def controller_run(tmp_path_factory):
     from siglona.runner import train
 
+    import os
+
     out = tmp_path_factory.mktemp("loco")
     cfg = _cfg(["task=locomotion", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
                 "algo.max_iterations=2", "logger.backends=[csv]"])
-    train(cfg, out)
+    cwd = os.getcwd()
+    os.chdir(out)  # the run also refreshes outputs/controllers/ of the working directory
+    try:
+        train(cfg, out)
+    finally:
+        os.chdir(cwd)
+    assert (out / "outputs" / "controllers" / "go2_controller.pt").is_file()
     return out
 
 

@@ -22,9 +22,20 @@ FORMAT = "siglona-controller/1"
 DEFAULT_CONTROLLER = "go2_controller.pt"
 
 
-def default_controller_path() -> Path:
+TRAINED_CONTROLLER = Path("outputs") / "controllers" / DEFAULT_CONTROLLER
+
+
+def shipped_controller_path() -> Path:
     """The controller shipped in the package (``siglona/assets/go2_controller.pt``)."""
     return Path(str(resources.files("siglona").joinpath("assets", DEFAULT_CONTROLLER)))
+
+
+def default_controller_path() -> Path:
+    """The controller ``task.controller=default`` means: the one shipped in the package if there
+    is one, else the last one ``python train.py task=locomotion`` wrote in this directory
+    (``outputs/controllers/go2_controller.pt``)."""
+    shipped = shipped_controller_path()
+    return shipped if shipped.is_file() else Path.cwd() / TRAINED_CONTROLLER
 
 
 def save_controller(path, parts, cfg, commit: str, iteration: int, frames: int):
@@ -86,9 +97,12 @@ class LowLevelController(torch.nn.Module):
 def load_controller(path: str | Path | None = None, device="cpu", obs_size: int | None = None) -> LowLevelController:
     """Load a siglona controller file or a TorchScript module (``obs_size`` must then be given
     unless the module's metadata says it)."""
-    path = default_controller_path() if path in (None, "", "default") else Path(path)
+    default = path in (None, "", "default")
+    path = default_controller_path() if default else Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"controller file {path} does not exist")
+        hint = (f" (no controller is shipped in {shipped_controller_path()}: train one with "
+                f"`python train.py task=locomotion`, or pass task.controller=PATH)") if default else ""
+        raise FileNotFoundError(f"controller file {path} does not exist{hint}")
     if _is_torchscript(path):
         module = torch.jit.load(str(path), map_location=device)
         module.eval()
