@@ -80,7 +80,7 @@ class LocoManipConfig:
     action_clip: tuple[float, float, float, float] = (0.5, 0.5, 0.5, math.pi / 6)
     action_bound_scale: float = 1.5
     base: str = "go2"               # go2 (simulated, default) | ideal (unit tests only)
-    controller: str = "default"     # path of a controller file; "default" is the shipped one
+    controller: str = "default"     # a controller file; "default": see controller.default_controller_path
     controller_obs_size: int | None = None  # input width of a TorchScript controller
     min_gravity_z: float = -0.5
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
