@@ -86,6 +86,7 @@ class IdealTracker:
         self.yaw = torch.zeros(num_envs, device=self.device)
         self.pitch = torch.zeros(num_envs, device=self.device)
         self.vel = torch.zeros(num_envs, 4, device=self.device)  # v_x, v_y, w_z, pitch rate
+        self.gravity_w = torch.tensor([0.0, 0.0, -1.0], device=self.device)
 
     @property
     def base_pos(self):
@@ -110,8 +111,7 @@ class IdealTracker:
 
     @property
     def projected_gravity(self):
-        g = torch.tensor([0.0, 0.0, -1.0], device=self.device).expand(self.num_envs, 3)
-        return quat_rotate_inverse(self.base_quat, g)
+        return quat_rotate_inverse(self.base_quat, self.gravity_w.expand(self.num_envs, 3))
 
     def reset(self, mask, gen, xy, yaw):
         m = mask.unsqueeze(-1)

@@ -106,6 +106,8 @@ class Go2:
         self.leg_geoms = torch.nonzero(is_leg).flatten()
         self.floor_geom = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self.gripper_site = mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, "gripper_center")
+        self.contact_geoms = torch.cat([self.foot_geoms, self.base_geoms, self.leg_geoms,
+                                        torch.tensor([self.floor_geom], device=dev)])
 
         self.default_joint_pos = torch.tensor(robot.default_joint_pos, device=dev, dtype=torch.float32)
         lo = torch.as_tensor(mjm.jnt_range[1:, 0], device=dev, dtype=torch.float32)
@@ -240,9 +242,7 @@ class Go2:
         ipos = fields["body_ipos"].clone()
         if rc.enabled:
             mu = self._uniform(*rc.friction, (n,), gen)
-            contact_geoms = torch.cat([self.foot_geoms, self.base_geoms, self.leg_geoms,
-                                       torch.tensor([self.floor_geom], device=self.device)])
-            friction[:, contact_geoms, 0] = mu.unsqueeze(-1)
+            friction[:, self.contact_geoms, 0] = mu.unsqueeze(-1)
             zeta = restitution_to_damping_ratio(self._uniform(*rc.restitution, (n,), gen))
             solref[:, self.foot_geoms, 1] = zeta.unsqueeze(-1)
             dm = self._uniform(*rc.added_mass, (n,), gen)
@@ -288,6 +288,14 @@ class ProprioHistory:
         self.cfg = cfg
         self.buffer = torch.zeros(robot.num_envs, cfg.history, PROPRIO_FRAME, device=robot.device)
         self.command_scale = torch.tensor(cfg.command_scale, device=robot.device)
+        self.noise_scale = torch.cat([
+            torch.full((3,), cfg.noise_ang_vel * cfg.ang_vel_scale),
+            torch.full((3,), cfg.noise_gravity),
+            torch.zeros(4),
+            torch.full((12,), cfg.noise_joint_pos),
+            torch.full((12,), cfg.noise_joint_vel * cfg.joint_vel_scale),
+            torch.zeros(12),
+        ]).to(robot.device)
 
     @property
     def size(self) -> int:
@@ -305,15 +313,8 @@ class ProprioHistory:
         ]
         frame = torch.cat(parts, -1)
         if c.noise and gen is not None:
-            scale = torch.cat([
-                torch.full((3,), c.noise_ang_vel * c.ang_vel_scale),
-                torch.full((3,), c.noise_gravity),
-                torch.zeros(4),
-                torch.full((12,), c.noise_joint_pos),
-                torch.full((12,), c.noise_joint_vel * c.joint_vel_scale),
-                torch.zeros(12),
-            ]).to(frame.device)
-            frame = frame + scale * (2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1)
+            noise = 2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1
+            frame = frame + self.noise_scale * noise
         return torch.nan_to_num(frame, nan=0.0, posinf=0.0, neginf=0.0)
 
     def push(self, frame: torch.Tensor) -> torch.Tensor:

@@ -153,6 +153,11 @@ class LocoManipEnv(EnvBase):
         self.clip = torch.tensor(cfg.action_clip, dtype=torch.float32, device=dev)
         self.gripper_b = torch.tensor(cfg.robot.gripper_center, dtype=torch.float32, device=dev)
         self.gripper_b = self.gripper_b.expand(n, 3)
+        cr, nc = cfg.camera_randomization, cfg.obs_noise
+        self.cam_pos_noise = torch.tensor(cr.pos, dtype=torch.float32, device=dev)
+        self.cam_rot_noise = torch.deg2rad(torch.tensor(cr.rot_deg, dtype=torch.float32, device=dev))
+        self.obs_noise_scale = torch.tensor([nc.gravity] * 3 + [nc.lin_vel] * 3 + [nc.ang_vel] * 3 + [0.0] * 7,
+                                            dtype=torch.float32, device=dev)
 
         z = lambda *s, **k: torch.zeros(*s, device=dev, **k)  # noqa: E731
         self.obj_idx = z(n, dtype=torch.long)
@@ -258,8 +263,8 @@ class LocoManipEnv(EnvBase):
         cr, n = self.cfg.camera_randomization, self.cfg.num_envs
         if not cr.enabled:
             return
-        dpos = torch.tensor(cr.pos, device=self.device) * (2 * self._rand(n, 3) - 1)
-        drot = torch.deg2rad(torch.tensor(cr.rot_deg, device=self.device)) * (2 * self._rand(n, 3) - 1)
+        dpos = self.cam_pos_noise * (2 * self._rand(n, 3) - 1)
+        drot = self.cam_rot_noise * (2 * self._rand(n, 3) - 1)
         # Perturbation in the base frame: R = Rz(yaw) Ry(pitch) Rx(roll) applied to the nominal mount.
         q = quat_from_euler_zyx(drot[:, 2], drot[:, 1], drot[:, 0])
         rot = quat_to_mat(q) @ self.cam_rot_b
@@ -315,9 +320,7 @@ class LocoManipEnv(EnvBase):
         noisy = clean
         nc = self.cfg.obs_noise
         if nc.enabled:
-            scale = torch.tensor([nc.gravity] * 3 + [nc.lin_vel] * 3 + [nc.ang_vel] * 3 + [0.0] * 7,
-                                 device=self.device)
-            noisy = clean + scale * self._randn(n, PROPRIO_SIZE)
+            noisy = clean + self.obs_noise_scale * self._randn(n, PROPRIO_SIZE)
         err = s["err"]
         visible = (self._visible_count(s["points_c"], s["normals_c"]) >= 10).float().unsqueeze(-1)
         critic = torch.cat([

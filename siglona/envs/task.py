@@ -112,7 +112,9 @@ class Targets:
 def optimal_pose(c, R_obj, extents, ttype, robot_xy, cfg: TaskGeometryConfig) -> Targets:
     """Optimal and hint EE poses for each env (see the module docstring)."""
     u = approach_direction(c, R_obj, extents, ttype, robot_xy)
-    offset = torch.tensor([cfg.offset_short, cfg.offset_long, cfg.offset_release], device=c.device)[ttype]
+    # Python scalars, not a device tensor built per call (that would be a host-to-device copy)
+    offset = torch.where(ttype == TASK_SHORT, cfg.offset_short,
+                         torch.where(ttype == TASK_LONG, cfg.offset_long, cfg.offset_release)).to(c.dtype)
     h = support_half_width(R_obj, extents, u)
     p = c - (h + offset).unsqueeze(-1) * u
     top = c[:, 2] + 0.5 * (R_obj[:, 2, :].abs() * extents).sum(-1)
@@ -137,11 +139,9 @@ def pose_errors(ee_pos, yaw, pitch, roll, tgt: Targets) -> dict[str, torch.Tenso
 
 def weighted_errors(err: dict, cfg: TaskGeometryConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(e_pos, e_rot): square roots of the weighted quadratic forms of the facts sheet."""
-    wp = torch.tensor(cfg.w_pos, device=err["dp"].device)
-    wr = torch.tensor(cfg.w_rot, device=err["dp"].device)
-    e_pos2 = (err["dp"].square() * wp).sum(-1)
-    dth = torch.stack([err["droll"], err["dpitch"], err["dyaw"]], -1)
-    e_rot2 = (dth.square() * wr).sum(-1)
+    dp2 = err["dp"].square()
+    e_pos2 = sum(w * dp2[:, i] for i, w in enumerate(cfg.w_pos))
+    e_rot2 = sum(w * err[k].square() for w, k in zip(cfg.w_rot, ("droll", "dpitch", "dyaw")))
     return e_pos2.sqrt(), e_rot2.sqrt()
 
 
