@@ -8,7 +8,6 @@ Runs differ in their seed (robot and object poses, physics randomisation, percep
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -48,7 +48,7 @@ class MultiLogger:
                 warnings.warn(f"wandb logging disabled: {err}")
         if config is not None:
             for lg in self.loggers:
-                if not hasattr(lg, "experiment") or "wandb" not in type(lg).__name__.lower():
+                if "wandb" not in type(lg).__name__.lower():  # wandb got the config at init
                     try:
                         lg.log_hparams(config)
                     except Exception as err:  # pragma: no cover

@@ -6,10 +6,9 @@ the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``).
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch

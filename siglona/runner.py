@@ -125,8 +125,6 @@ def train(cfg, run_dir: str | Path):
     torch.manual_seed(seed)
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     if world > 1:
-        from omegaconf import OmegaConf
-
         cfg = OmegaConf.merge(cfg, {"seed": seed})
     env = make_env(cfg, device)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)

@@ -19,10 +19,9 @@ import numpy as np
 import torch
 
 from .envs.controller import load_controller
-from .envs.go2 import PROPRIO_FRAME, ProprioConfig
+from .envs.go2 import ProprioConfig
 from .envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
 from .envs.robot import RobotConfig, build_go2_model
-from .envs.sim import SimConfig
 
 
 def _summary(err_sq: np.ndarray, falls: np.ndarray) -> dict:

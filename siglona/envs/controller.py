@@ -9,7 +9,6 @@ The observation layout is :class:`siglona.envs.go2.ProprioHistory`'s.
 
 from __future__ import annotations
 
-import dataclasses
 import zipfile
 from importlib import resources
 from pathlib import Path
@@ -40,8 +39,6 @@ def default_controller_path() -> Path:
 
 def save_controller(path, parts, cfg, commit: str, iteration: int, frames: int):
     """Save the trained actor of a locomotion run as a controller file."""
-    from ..modules import export_actor  # noqa: F401  (fails early if exporting is impossible)
-
     task = to_container(cfg.task)
     state = {
         "format": FORMAT,

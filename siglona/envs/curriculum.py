@@ -7,7 +7,6 @@ otherwise, with P_i(rho) = p_end + (p_start - p_end) exp(-lambda rho).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch

@@ -8,7 +8,7 @@ Everything is batched over worlds and stays on the sim's device.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import torch

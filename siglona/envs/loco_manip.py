@@ -26,7 +26,7 @@ from .object_bank import ObjectBank, ObjectSetConfig
 from .robot import RobotConfig, cam_rotation_base_cv
 from .rotations import euler_zyx, make_transform, quat_from_euler_zyx, quat_rotate, quat_to_mat
 from .sim import SimConfig
-from .task import (TASK_NAMES, TASK_RELEASE, TaskGeometryConfig, is_failure, is_success,
+from .task import (TASK_NAMES, Targets, TaskGeometryConfig, is_failure, is_success,
                    optimal_pose, path_distance, pose_errors, weighted_errors)
 
 
@@ -106,7 +106,8 @@ class LocoManipConfig:
 
 PROPRIO_SIZE = 3 + 3 + 3 + 4 + 3  # gravity, lin vel, ang vel, previous action, task one-hot
 CRITIC_SIZE = PROPRIO_SIZE + 3 + 2 + 1 + 1 + 3 + 1
-INIT_STATE_DIM = 8  # object index, object x, y, yaw, up-axis, robot x, y, yaw
+INIT_STATE_DIM = 8
+MIN_VISIBLE = 10  # visible points for the target to count as in view (as SigmaPointTransform's default)  # object index, object x, y, yaw, up-axis, robot x, y, yaw
 
 
 class LocoManipEnv(EnvBase):
@@ -298,8 +299,6 @@ class LocoManipEnv(EnvBase):
         quat = b.base_quat
         yaw, pitch, roll = euler_zyx(quat)
         ee = b.base_pos + quat_rotate(quat, self.gripper_b)
-        from .task import Targets
-
         tgt = Targets(self.p_opt, self.p_hint, self.yaw_opt, self.pitch_opt, self.u)
         err = pose_errors(ee, yaw, pitch, roll, tgt)
         e_pos, e_rot = weighted_errors(err, self.cfg.geometry)
@@ -311,6 +310,7 @@ class LocoManipEnv(EnvBase):
             "d_path": path_distance(ee, tgt), "gravity_b": b.projected_gravity,
             "lin_vel_b": b.lin_vel_b, "ang_vel_b": b.ang_vel_b,
             "success": is_success(err, self.cfg.geometry),
+            "visible": self._visible_count(points_c, normals_c) >= MIN_VISIBLE,
         }
 
     def _observe(self, s) -> dict:
@@ -322,7 +322,7 @@ class LocoManipEnv(EnvBase):
         if nc.enabled:
             noisy = clean + self.obs_noise_scale * self._randn(n, PROPRIO_SIZE)
         err = s["err"]
-        visible = (self._visible_count(s["points_c"], s["normals_c"]) >= 10).float().unsqueeze(-1)
+        visible = s["visible"].float().unsqueeze(-1)
         critic = torch.cat([
             clean, err["dp"], err["dyaw"].unsqueeze(-1), err["dpitch"].unsqueeze(-1),
             s["d_path"].unsqueeze(-1), (self.hold.float() / self.hold_steps).unsqueeze(-1),
@@ -380,7 +380,7 @@ class LocoManipEnv(EnvBase):
         truncated = (self.step_count >= self.max_steps) & ~terminated
         s.update(action=action, action_clipped=clipped, last_action=self.last_action,
                  v_base=s["lin_vel_b"][:, 0:2],
-                 out_of_fov=self._visible_count(s["points_c"], s["normals_c"]) < 10)
+                 out_of_fov=~s["visible"])
         terms = torch.stack([R.REWARD_TERMS[k](s, self.cfg.reward) * w
                              for k, w in self.reward_weights.items()], -1)
         terms = torch.nan_to_num(terms, nan=0.0, posinf=0.0, neginf=0.0)

@@ -9,12 +9,10 @@ after a step needs no synchronisation. The same code runs on Warp's CPU device f
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
 import mujoco
-import numpy as np
 import torch
 import warp as wp
 
@@ -131,7 +129,7 @@ class WarpSim:
 
     def _warm_up(self):
         """Run each entry point once (compiling its kernels), then capture graphs on CUDA."""
-        fns = {"physics": self._physics, "reset": self._reset_worlds, "forward": self._forward}
+        self._fns = fns = {"physics": self._physics, "reset": self._reset_worlds, "forward": self._forward}
         with wp.ScopedDevice(self.wp_device):
             for fn in fns.values():
                 fn()
@@ -162,7 +160,7 @@ class WarpSim:
             if graph is not None:
                 wp.capture_launch(graph)
             else:
-                {"physics": self._physics, "reset": self._reset_worlds, "forward": self._forward}[name]()
+                self._fns[name]()
 
     # -- public API --------------------------------------------------------------------------
     @property

@@ -25,7 +25,7 @@ Frames and conventions (world z-up):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 

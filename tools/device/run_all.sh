@@ -1,13 +1,7 @@
 # One device call: locomotion training, tracking benchmark, then SigLoMa training with the new
 # controller in what time is left. Everything lands in $OUT (log.txt + results).
-set -o pipefail
-export PYTHONPATH=/tmp/site:$PWD MENAGERIE_ROOT=$PWD/.menagerie WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 WANDB_MODE=disabled
-T0=$(date +%s); LIMIT=${LIMIT:-540}
-L=$OUT/log.txt
-el() { echo $(( $(date +%s) - T0 )); }
-filt() { grep --line-buffered -v "^Module .* load on device\|took .*ms"; }
-{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-  python -c "import torch, warp, mujoco_warp, torchrl; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'warp', warp.__version__)"; } >> $L 2>&1
+source "$(dirname "$0")/common.sh"
+LIMIT=${LIMIT:-540}
 RES=""; [ -n "$RESUME" ] && RES="resume=$RESUME"
 python train.py task=locomotion $RES env.num_envs=${LOCO_ENVS:-4096} algo.deadline=$(( T0 + ${LOCO_END:-360} )) algo.print_every=10 hydra.run.dir=/tmp/loco hydra.output_subdir=null logger.backends=[csv] 2>&1 | filt >> $L
 echo "== loco done at $(el)s" >> $L

@@ -1,12 +1,6 @@
 # A short device call: locomotion training to a deadline, tracking, CUDA transform tests, bench.
-set -o pipefail
-export PYTHONPATH=/tmp/site:$PWD MENAGERIE_ROOT=$PWD/.menagerie WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 WANDB_MODE=disabled
-T0=$(date +%s); LIMIT=${LIMIT:-430}
-L=$OUT/log.txt
-el() { echo $(( $(date +%s) - T0 )); }
-filt() { grep --line-buffered -v "^Module .* load on device\|took .*ms"; }
-{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-  python -c "import torch, warp, mujoco_warp, torchrl; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'warp', warp.__version__)"; } >> $L 2>&1
+source "$(dirname "$0")/common.sh"
+LIMIT=${LIMIT:-430}
 python train.py task=locomotion env.num_envs=4096 algo.deadline=$(( T0 + LIMIT - 130 )) algo.print_every=10 hydra.run.dir=/tmp/loco hydra.output_subdir=null logger.backends=[csv] 2>&1 | filt >> $L
 echo "== loco done at $(el)s" >> $L
 mkdir -p $OUT/loco && cp /tmp/loco/checkpoint.pt /tmp/loco/controller.pt /tmp/loco/metrics.jsonl $OUT/loco/ 2>>$L

@@ -1,0 +1,9 @@
+# Shared setup of the device scripts (sourced): environment, timer, log, output filter.
+set -o pipefail
+export PYTHONPATH=/tmp/site:$PWD MENAGERIE_ROOT=$PWD/.menagerie WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 WANDB_MODE=disabled
+T0=$(date +%s)
+L=$OUT/log.txt
+el() { echo $(( $(date +%s) - T0 )); }
+filt() { grep --line-buffered -v "^Module .* load on device\|took .*ms"; }
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+  python -c "import torch, warp, mujoco_warp, torchrl; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'warp', warp.__version__)"; } >> $L 2>&1
