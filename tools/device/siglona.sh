@@ -1,0 +1,16 @@
+# Device call 2 (same warm machine, or a fresh one with CONTROLLER carried in): SigLoMa training to
+# a deadline with the trained controller, then the throughput table.
+source "$(dirname "$0")/common.sh"
+LIMIT=${LIMIT:-570}
+CONTROLLER=${CONTROLLER:-/tmp/loco/controller.pt}
+BENCH_S=${BENCH_S:-100}
+python train.py +experiment=siglona task.controller=$CONTROLLER ${SIG_ARGS:-} \
+  algo.deadline=$(( T0 + LIMIT - BENCH_S - 20 )) algo.log_every=10 algo.save_every=25 logger.video_every=0 \
+  hydra.run.dir=/tmp/sig hydra.output_subdir=null logger.backends=[csv] 2>&1 | filt > $OUT/sig_train.txt
+echo "== siglona exit $? at $(el)s" >> $L
+tail -30 $OUT/sig_train.txt >> $L
+mkdir -p $OUT/sig && cp /tmp/sig/checkpoint.pt /tmp/sig/metrics.jsonl $OUT/sig/ 2>>$L
+timeout $(( LIMIT - $(el) - 5 )) python -m siglona.bench --nworld 4096 --rows physics loco_env siglona_env siglona_tf \
+  --steps 50 --controller $CONTROLLER --json $OUT/bench.json 2>&1 | filt | tail -12 >> $L
+echo "== all done at $(el)s" >> $L
+tail -c 11000 $L
