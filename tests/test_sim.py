@@ -146,3 +146,24 @@ def test_restitution_mapping():
     back = torch.exp(-zeta * np.pi / torch.sqrt(1 - zeta**2))
     np.testing.assert_allclose(back[1:].numpy(), e[1:].numpy(), rtol=1e-5)
     assert zeta[0] == 1.0 and (zeta[1:] < 1).all()
+
+
+def test_parallel_compile_leaves_the_state_alone(converged_model, sim):
+    # The parallel pre-compile runs the pipeline stages on throw-away data; the sim it belongs to
+    # must start from, and step to, exactly what a serially compiled sim gives.
+    par = WarpSim(converged_model, SimConfig(nworld=3, device="cpu", decimation=4, compile_workers=2))
+    sim.reset(torch.ones(3, dtype=torch.bool), sim.init_qpos.expand(3, -1).clone(),
+              torch.zeros_like(sim.qvel), sim.init_ctrl.expand(3, -1).clone())
+    torch.testing.assert_close(par.qpos, sim.qpos, rtol=0, atol=0)
+    for k in range(5):
+        ctrl = torch.as_tensor(_controls(converged_model, k), dtype=torch.float32)
+        for s in (par, sim):
+            s.ctrl.copy_(ctrl.expand(3, -1))
+            s.step()
+    torch.testing.assert_close(par.qpos, sim.qpos, rtol=0, atol=0)
+    torch.testing.assert_close(par.qvel, sim.qvel, rtol=0, atol=0)
+
+
+def test_compile_workers_validated():
+    with pytest.raises(ValueError, match="compile_workers"):
+        SimConfig(compile_workers=-2)

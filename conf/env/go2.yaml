@@ -5,4 +5,5 @@ sim:
   nconmax: 16        # contacts per world
   njmax: 96          # constraint rows per world
   graph: true        # capture the decimation substeps as one CUDA graph
+  compile_workers: -1  # threads compiling the kernels at start-up (-1: one per core on CUDA, serial on CPU)
   max_qvel: 1000.0

@@ -9,7 +9,9 @@ after a step needs no synchronisation. The same code runs on Warp's CPU device f
 
 from __future__ import annotations
 
+import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import mujoco
@@ -30,10 +32,17 @@ class SimConfig:
     nconmax: int = 16
     njmax: int = 96
     graph: bool = True
+    # Threads that compile the physics kernels in parallel before the first step (0: serial, as
+    # Warp does by default). Compilation dominates start-up on CUDA (minutes, serially); on the
+    # CPU device Warp's compiles do not overlap, so -1 means one per core (at most 16) on CUDA
+    # and serial on CPU.
+    compile_workers: int = -1
     # |qvel| above this (or a non-finite state) marks a world as diverged.
     max_qvel: float = 1.0e3
 
     def __post_init__(self):
+        if int(self.compile_workers) < -1:
+            raise ValueError(f"sim.compile_workers must be >= -1, got {self.compile_workers}")
         for name in ("nworld", "decimation", "nconmax", "njmax"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"sim.{name} must be a positive integer, got {getattr(self, name)}")
@@ -127,9 +136,46 @@ class WarpSim:
     def _forward(self):
         mjw.forward(self.m, self.d)
 
+    def _compile_parallel(self):
+        """Compile the kernels of the physics pipeline on several threads.
+
+        Warp compiles a module when it is first launched, one after the other; ``mjw.step`` needs
+        hundreds. Here each stage of the pipeline runs once on its own one-world copy of the data,
+        each stage on a thread of a pool, so the (GIL-free) native compiles overlap. The results of
+        these runs are thrown away; what stays is the compiled modules (in memory and in Warp's
+        kernel cache), which the serial warm-up then finds. A stage that fails here is compiled by
+        the warm-up instead.
+        """
+        workers = int(self.cfg.compile_workers)
+        if workers == -1:
+            workers = min(os.cpu_count() or 1, 16) if self.wp_device.is_cuda else 0
+        if workers <= 1:
+            return
+        m, mjm, mjd, njmax, nconmax = self.m, self.mjm, self.mjd, int(self.cfg.njmax), int(self.cfg.nconmax)
+        integrator = {int(mjw.IntegratorType.EULER): mjw.euler, int(mjw.IntegratorType.RK4): mjw.rungekutta4,
+                      int(mjw.IntegratorType.IMPLICITFAST): mjw.implicit, int(mjw.IntegratorType.IMPLICIT): mjw.implicit}
+        stages = [mjw.kinematics, mjw.com_pos, mjw.camlight, mjw.tendon, mjw.crb, mjw.factor_m, mjw.collision,
+                  mjw.make_constraint, mjw.transmission, mjw.sensor_pos, mjw.energy_pos, mjw.fwd_velocity,
+                  mjw.sensor_vel, mjw.energy_vel, mjw.fwd_actuation, mjw.fwd_acceleration, mjw.solve,
+                  mjw.rne_postconstraint, mjw.sensor_acc, integrator.get(int(mjm.opt.integrator), mjw.euler),
+                  lambda m_, d_: mjw.reset_data(m_, d_, reset=wp.ones(1, dtype=bool))]
+
+        def run(stage):
+            try:
+                with wp.ScopedDevice(self.wp_device):
+                    d = mjw.put_data(mjm, mjd, nworld=1, nconmax=nconmax, njmax=njmax)
+                    stage(m, d)
+                    wp.synchronize_device(self.wp_device)
+            except Exception:  # noqa: BLE001 - the serial warm-up compiles (and reports) it
+                pass
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(run, stages))
+
     def _warm_up(self):
         """Run each entry point once (compiling its kernels), then capture graphs on CUDA."""
         self._fns = fns = {"physics": self._physics, "reset": self._reset_worlds, "forward": self._forward}
+        self._compile_parallel()
         with wp.ScopedDevice(self.wp_device):
             for fn in fns.values():
                 fn()

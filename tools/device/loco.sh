@@ -16,6 +16,7 @@ LOCO=$!
     tests/test_kalman.py tests/test_history.py tests/test_noise.py 2>&1 | tail -4; } >> $L 2>&1
 wait $LOCO; echo "== loco exit $? at $(el)s" >> $L
 filt < $OUT/loco_train.txt | tail -40 >> $L
+echo "warp modules: $(grep -c '(compiled)' $OUT/loco_train.txt) compiled, $(grep -c '(cached)' $OUT/loco_train.txt) from the cache" >> $L
 mkdir -p $OUT/loco && cp /tmp/loco/controller.pt /tmp/loco/metrics.jsonl $OUT/loco/ 2>>$L
 timeout $(( LIMIT - $(el) - 5 )) python -m siglona.tracking --controller /tmp/loco/controller.pt --episodes 1000 \
   --c-episodes 5 --json $OUT/tracking.json 2>&1 | filt | tail -10 >> $L

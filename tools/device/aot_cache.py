@@ -1,0 +1,93 @@
+"""Build, on a machine without a GPU, Warp's CUDA kernel cache for the runs of tools/device.
+
+Warp compiles a module when it is first launched; on a fresh GPU machine the MuJoCo Warp pipeline
+of siglona takes minutes of compiling before the first step. Warp's NVRTC works without a GPU, so
+this script runs the locomotion and SigLoMa envs on Warp's CPU device (which creates every
+kernel the step path uses), then compiles each module that ran for CUDA: as sm_90 CUBIN and as
+PTX for Warp's default PTX arch (which of the two a GPU loads depends on its driver). The CUDA
+artifacts go into one tarball; unpacked into WARP_CACHE_PATH on the GPU machine, the modules load
+without compiling. Kernels that only a CUDA code path creates still compile there.
+
+    python tools/device/aot_cache.py --out .gpu/aot/warpcache.tar.xz
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tarfile
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _envs(controller: str):
+    from hydra import compose, initialize_config_dir
+
+    from siglona.runner import make_env
+
+    common = ["device=cpu", "env.num_envs=4"]
+    with initialize_config_dir(str(ROOT / "conf"), version_base=None):
+        yield make_env(compose("config", ["task=locomotion", *common]), "cpu")
+        yield make_env(compose("config", ["+experiment=siglona", f"task.controller={controller}", *common]), "cpu")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(ROOT / ".gpu/aot/warpcache.tar.xz"))
+    ap.add_argument("--controller", default=str(ROOT / ".devrun/untrained_controller.pt"))
+    ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args()
+
+    import warp as wp
+
+    cache = Path(tempfile.mkdtemp(prefix="siglona_warpcache_"))
+    wp.config.kernel_cache_dir = str(cache)
+    wp.config.quiet = True
+    wp.init()
+    from warp._src import context
+
+    t0 = time.time()
+    for env in _envs(args.controller):
+        td = env.reset()
+        for _ in range(3):
+            td = env.rand_step(td)
+        env.close()
+    mods = [m for m in context.user_modules.values() if m.execs]
+    print(f"{len(mods)} modules ran on the CPU device ({time.time() - t0:.0f} s)")
+
+    ptx_arch = min(args.arch, context.runtime.default_ptx_arch)
+    jobs = [(m, False, args.arch) for m in mods] + [(m, True, ptx_arch) for m in mods]
+    failed = []
+
+    def build(job):
+        mod, use_ptx, arch = job
+        try:
+            wp.compile_aot_module(mod, arch=arch, use_ptx=use_ptx)
+        except Exception as err:  # noqa: BLE001 - reported below; the GPU then compiles it
+            failed.append(f"{mod.name} ({'ptx' if use_ptx else 'cubin'}): {err}")
+
+    t0 = time.time()
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        list(pool.map(build, jobs))
+    print(f"compiled {len(jobs) - len(failed)} of {len(jobs)} CUDA artifacts in {time.time() - t0:.0f} s")
+    for line in failed:
+        print("  failed:", line)
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    version_dir = Path(wp.config.kernel_cache_dir)
+    keep = (".cubin", ".ptx", ".meta")
+    with tarfile.open(out, "w:xz") as tar:
+        for path in sorted(version_dir.rglob("*")):
+            if path.is_file() and path.suffix in keep and "_p" not in path.parent.name.rsplit("_", 1)[-1]:
+                tar.add(path, arcname=str(path.relative_to(version_dir.parent)))
+    print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB); unpack into WARP_CACHE_PATH")
+
+
+if __name__ == "__main__":
+    main()
