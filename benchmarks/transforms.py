@@ -1,5 +1,5 @@
 # Perception-transform timings on CUDA (4096 envs x 1000 points): `python benchmarks/transforms.py`.
-# Also checks whether torch.linalg.eigh synchronises (the reason for the Jacobi solver).
+# Also checks whether torch.linalg.eigh synchronises (the reason for siglona's own eigensolver).
 import time, torch
 from tensordict import TensorDict
 from siglona.transforms import *
@@ -17,7 +17,12 @@ def tm(f, n=50):
     f(); torch.cuda.synchronize(); t = time.perf_counter()
     for _ in range(n): f()
     torch.cuda.synchronize(); return (time.perf_counter() - t) / n * 1e3
-print("eigh ms %.3f  jacobi ms %.3f" % (tm(lambda: torch.linalg.eigh(A)), tm(lambda: symmetric_eig3(A))))
+base = tm(lambda: torch.linalg.eigh(A))
+print("| eigensolver (4096 x 3x3) | ms | x eigh |\n|---|---|---|")
+for name, f in [("torch.linalg.eigh (syncs)", lambda: torch.linalg.eigh(A)),
+                ("symmetric_eig3 closed_form", lambda: symmetric_eig3(A)),
+                ("symmetric_eig3 jacobi", lambda: symmetric_eig3(A, method="jacobi"))]:
+    ms = tm(f); print(f"| {name} | {ms:.3f} | {ms / base:.2f} |")
 B, N = 4096, 1000
 n = torch.nn.functional.normalize(torch.randn(B, N, 3, device=dev), dim=-1)
 pts = 0.05 * n + torch.tensor([0.0, 0.1, 1.0], device=dev)

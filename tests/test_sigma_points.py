@@ -123,14 +123,23 @@ def test_sigma_points_match_reference_up_to_pair_order():
         np.testing.assert_allclose(lengths, alpha[b] * np.sqrt(lam), rtol=1e-3)
 
 
-def test_symmetric_eig3_matches_numpy_including_degenerate():
+@pytest.mark.parametrize("method", ["closed_form", "jacobi"])
+def test_symmetric_eig3_matches_numpy_including_degenerate(method):
     rng = np.random.default_rng(2)
     X = rng.normal(size=(500, 3, 3))
     A = X @ X.transpose(0, 2, 1)
     Q = np.stack([random_rotation(rng) for _ in range(100)])
-    A[:100] = Q @ np.diag([2.0, 2.0, 0.5]) @ Q.transpose(0, 2, 1)  # repeated eigenvalue
+
+    def rotated(diag, k):
+        return Q[:k] @ np.diag(diag) @ Q[:k].transpose(0, 2, 1)
+
+    A[:100] = rotated([2.0, 2.0, 0.5], 100)  # repeated largest eigenvalue
     A[100:110] = 0.0
-    evals, V = symmetric_eig3(torch.from_numpy(A))
+    A[110:120] = rotated([3.0, 3.0, 3.0], 10)  # a multiple of I
+    A[120:130] = rotated([1.0, 1.0 + 1e-9, 0.3], 10)  # nearly repeated
+    A[130:140] = rotated([1e-6, 2e-7, 0.0], 10)  # a small planar cloud
+    A[140:150] = rotated([5.0, 1e-3, 1e-3], 10)  # repeated smallest eigenvalue
+    evals, V = symmetric_eig3(torch.from_numpy(A), method=method)
     evals, V = evals.numpy(), V.numpy()
     ref = np.linalg.eigvalsh(A)[:, ::-1]
     np.testing.assert_allclose(evals, ref, atol=1e-10)
@@ -138,6 +147,19 @@ def test_symmetric_eig3_matches_numpy_including_degenerate():
     np.testing.assert_allclose(V @ (evals[:, :, None] * V.transpose(0, 2, 1)), A, atol=1e-10)
     lead = np.take_along_axis(V, np.abs(V).argmax(1)[:, None, :], 1)
     assert np.all(lead >= 0)
+    # the eigenvector of a simple eigenvalue is unique up to sign: compare it where it is
+    _, R = np.linalg.eigh(A[:100])  # ascending: column 0 belongs to the simple 0.5
+    np.testing.assert_allclose(np.abs((V[:100, :, 2] * R[:, :, 0]).sum(-1)), 1.0, atol=1e-10)
+    # float32 (the training dtype) to float32 precision
+    e32, V32 = symmetric_eig3(torch.from_numpy(A).float(), method=method)
+    np.testing.assert_allclose(e32.double().numpy(), ref, atol=2e-5 * np.abs(ref).max())
+
+
+def test_symmetric_eig3_bad_input():
+    with pytest.raises(ValueError, match="3, 3"):
+        symmetric_eig3(torch.zeros(4, 2, 2))
+    with pytest.raises(ValueError, match="method"):
+        symmetric_eig3(torch.zeros(4, 3, 3), method="qr")
 
 
 def test_invalid_is_finite_zeros():

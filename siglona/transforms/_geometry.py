@@ -125,20 +125,89 @@ def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
 _JACOBI_PAIRS = ((0, 1), (0, 2), (1, 2))
 
 
-def symmetric_eig3(A: torch.Tensor, sweeps: int = 5):
-    """Eigen-decomposition of symmetric ``[..., 3, 3]`` matrices by cyclic Jacobi rotations.
+def symmetric_eig3(A: torch.Tensor, method: str = "closed_form", sweeps: int = 5):
+    """Eigen-decomposition of symmetric ``[..., 3, 3]`` matrices, without host syncs.
 
-    A sync-free replacement for ``torch.linalg.eigh`` (which reads its convergence flag
-    back to the host on CUDA): a fixed number of sweeps, each zeroing the three
-    off-diagonal pairs in turn with a rotation of angle at most pi/4. Four sweeps bring a
-    3x3 matrix to float64 precision (the convergence is quadratic); the default does five.
+    A replacement for ``torch.linalg.eigh`` (which reads its convergence flag back to the host
+    on CUDA). ``method``:
+
+    * ``"closed_form"`` (default): a fixed sequence of about fifty batched element-wise ops.
+      The eigenvalues of the shifted and scaled matrix come from the trigonometric solution of
+      its characteristic cubic; the eigenvector of the eigenvalue farthest from the other two
+      (a simple one, always) is the largest cross product of two rows of ``C - beta I``; the
+      other two diagonalise the 2x2 restriction of the matrix to its orthogonal complement by
+      one exact rotation, which stays well defined for repeated eigenvalues. The returned
+      eigenvalues are the Rayleigh quotients ``v^T A v`` of the orthonormal vectors.
+    * ``"jacobi"``: ``sweeps`` cyclic Jacobi sweeps (rotations of angle at most pi/4); four
+      reach float64 precision on a 3x3 matrix. About five times as many kernel launches.
 
     Returns ``(evals [..., 3], evecs [..., 3, 3])`` with eigenvalues in DEScending order and
     the eigenvectors as the COLUMNS of ``evecs`` (``A @ evecs[..., :, k] = evals[..., k] *
     evecs[..., :, k]``). Sign convention: each eigenvector is flipped so that its component of
     largest magnitude is positive (the first such component on exact ties).
     """
+    if A.shape[-2:] != (3, 3):
+        raise ValueError(f"symmetric_eig3 expects [..., 3, 3] matrices, got shape {tuple(A.shape)}")
     A = 0.5 * (A + A.transpose(-1, -2))
+    if method == "closed_form":
+        evals, V = _eig3_closed_form(A)
+    elif method == "jacobi":
+        evals, V = _eig3_jacobi(A, sweeps)
+    else:
+        raise ValueError(f"symmetric_eig3 method={method!r}; choose 'closed_form' or 'jacobi'")
+    evals, order = torch.sort(evals, dim=-1, descending=True)
+    V = torch.gather(V, -1, order.unsqueeze(-2).expand(V.shape))
+    # sign convention: largest-|component| positive
+    idx = V.abs().argmax(dim=-2, keepdim=True)  # [..., 1, 3]
+    lead = torch.gather(V, -2, idx)
+    return evals, torch.where(lead < 0, -V, V)
+
+
+def _unit(v: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """``v / |v|`` over the last dim, ``fallback`` where ``|v|`` is 0."""
+    n = v.norm(dim=-1, keepdim=True)
+    return torch.where(n > torch.finfo(v.dtype).tiny, v / n.clamp_min(torch.finfo(v.dtype).tiny), fallback)
+
+
+def _eig3_closed_form(A: torch.Tensor):
+    eye = torch.eye(3, dtype=A.dtype, device=A.device)
+    tiny = torch.finfo(A.dtype).tiny
+    # Shift by the mean eigenvalue and scale to unit spread: C = (A - q I) / p has eigenvalues
+    # beta_k = 2 cos(phi + 2 pi k / 3) with cos(3 phi) = det(C) / 2.
+    q = torch.diagonal(A, dim1=-2, dim2=-1).mean(-1)
+    B = A - q[..., None, None] * eye
+    p = ((B * B).sum((-2, -1)) / 6.0).sqrt()
+    C = B / p.clamp_min(tiny)[..., None, None]
+    r = (torch.linalg.det(C) / 2.0).clamp(-1.0, 1.0)
+    phi = torch.acos(r) / 3.0
+    # The eigenvalue farthest from the other two: the largest when r >= 0, else the smallest.
+    beta = torch.where(r >= 0, 2.0 * torch.cos(phi), 2.0 * torch.cos(phi + 2.0 * math.pi / 3.0))
+    M = C - beta[..., None, None] * eye
+    rows = M.unbind(-2)
+    crosses = torch.stack([torch.linalg.cross(rows[0], rows[1]), torch.linalg.cross(rows[0], rows[2]),
+                           torch.linalg.cross(rows[1], rows[2])], dim=-2)  # [..., 3, 3]
+    best = (crosses * crosses).sum(-1).argmax(-1)  # [...]
+    v0 = torch.gather(crosses, -2, best[..., None, None].expand(best.shape + (1, 3))).squeeze(-2)
+    ex = eye[0].expand_as(v0)
+    v0 = _unit(v0, ex)  # C = 0 (a multiple of I): any basis
+    # An orthonormal basis (u, w) of the plane orthogonal to v0.
+    x, y, z = v0.unbind(-1)
+    zero = torch.zeros_like(x)
+    u = torch.where((x.abs() > y.abs())[..., None], torch.stack([-z, zero, x], -1), torch.stack([zero, z, -y], -1))
+    u = _unit(u, eye[1].expand_as(v0))
+    w = torch.linalg.cross(v0, u)
+    # The 2x2 restriction [u w]^T C [u w], diagonalised by one rotation.
+    Cu = (C @ u.unsqueeze(-1)).squeeze(-1)
+    Cw = (C @ w.unsqueeze(-1)).squeeze(-1)
+    m00, m01, m11 = (u * Cu).sum(-1), (u * Cw).sum(-1), (w * Cw).sum(-1)
+    theta = 0.5 * torch.atan2(2.0 * m01, m00 - m11)
+    c, s = torch.cos(theta)[..., None], torch.sin(theta)[..., None]
+    V = torch.stack([v0, c * u + s * w, c * w - s * u], dim=-1)  # columns
+    evals = (V * (A @ V)).sum(-2)  # Rayleigh quotients
+    return evals, V
+
+
+def _eig3_jacobi(A: torch.Tensor, sweeps: int):
     batch = A.shape[:-2]
     eye = torch.eye(3, dtype=A.dtype, device=A.device).expand(batch + (3, 3))
     V = eye.clone()
@@ -161,14 +230,7 @@ def symmetric_eig3(A: torch.Tensor, sweeps: int = 5):
             J[..., q, p] = -s
             A = J.transpose(-1, -2) @ A @ J
             V = V @ J
-    evals = torch.diagonal(A, dim1=-2, dim2=-1)
-    evals, order = torch.sort(evals, dim=-1, descending=True)
-    V = torch.gather(V, -1, order.unsqueeze(-2).expand(V.shape))
-    # sign convention: largest-|component| positive
-    idx = V.abs().argmax(dim=-2, keepdim=True)  # [..., 1, 3]
-    lead = torch.gather(V, -2, idx)
-    sign = torch.where(lead < 0, -torch.ones_like(lead), torch.ones_like(lead))
-    return evals, V * sign
+    return torch.diagonal(A, dim1=-2, dim2=-1), V
 
 
 def reset_mask(tensordict, reset_key, batch_shape: torch.Size, device) -> torch.Tensor:
