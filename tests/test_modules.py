@@ -597,3 +597,26 @@ def test_checkpoint_roundtrip_weights_only():
     assert torch.equal(a, b) and torch.equal(va, vb)
     # actor, critic and the shared normaliser hold the same statistics after loading
     assert torch.equal(fresh.normalizer.stat("proprio").mean, parts.normalizer.stat("proprio").mean)
+
+
+def test_bounded_tanh_normal_equals_torchrl_tanh_normal():
+    # Same distribution as torchrl's TanhNormal with the same bounds (which it reads back to
+    # the host on construction); here nothing is read back.
+    from torchrl.modules import TanhNormal
+
+    from siglona.modules import BoundedTanhNormal
+
+    g = torch.Generator().manual_seed(0)
+    loc, scale = torch.randn(64, 4, generator=g) * 2, torch.rand(64, 4, generator=g) + 0.05
+    ours, ref = BoundedTanhNormal(loc, scale, LOW, HIGH), TanhNormal(loc, scale, low=LOW, high=HIGH)
+    torch.manual_seed(1)
+    a = ours.sample()
+    torch.manual_seed(1)
+    b = ref.sample()
+    torch.testing.assert_close(a, b)
+    assert bool(((a >= LOW) & (a <= HIGH)).all())
+    torch.testing.assert_close(ours.log_prob(a), ref.log_prob(a))
+    torch.testing.assert_close(ours.deterministic_sample, ref.deterministic_sample)
+    # the deterministic action is the affine image of tanh(loc) (float64 reference)
+    expect = (HIGH.double() + LOW.double()) / 2 + (HIGH.double() - LOW.double()) / 2 * torch.tanh(loc.double())
+    torch.testing.assert_close(ours.deterministic_sample.double(), expect, rtol=1e-5, atol=1e-5)

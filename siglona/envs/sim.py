@@ -180,18 +180,10 @@ class WarpSim:
             for fn in fns.values():
                 fn()
             if self._use_graph:
-                # Capture on a side stream (the legacy default stream cannot capture); the graphs
-                # are launched on torch's stream later.
-                capture_stream = wp.Stream(self.wp_device)
-                wp.synchronize_device(self.wp_device)
-                for name, fn in fns.items():
-                    try:
-                        with wp.ScopedCapture(device=self.wp_device, stream=capture_stream) as cap:
-                            fn()
-                        self._graphs[name] = cap.graph
-                    except Exception as err:  # pragma: no cover - depends on the driver
-                        warnings.warn(f"CUDA graph capture of {name!r} failed ({err}); running eagerly")
+                self._capture(fns)
             wp.synchronize_device(self.wp_device)
+        if self._graphs:
+            self._check_graphs()
         # Leave the worlds in their initial state.
         self.reset_mask.fill_(True)
         self._run("reset")
@@ -199,6 +191,38 @@ class WarpSim:
         self.ctrl.copy_(self.init_ctrl.expand_as(self.ctrl))
         self._run("forward")
         self.reset_mask.fill_(False)
+
+    def _capture(self, fns):
+        """Capture each entry point as a CUDA graph on a side stream (the legacy default stream
+        cannot capture). The side stream is made Warp's current stream for the capture: Warp's
+        launches (and mujoco_warp's) go to the current stream, so capturing any other stream
+        would record nothing while the kernels ran eagerly. The graphs are launched on torch's
+        stream later."""
+        capture_stream = wp.Stream(self.wp_device)
+        wp.synchronize_device(self.wp_device)
+        with wp.ScopedStream(capture_stream, sync_enter=False):
+            for name, fn in fns.items():
+                try:
+                    with wp.ScopedCapture(device=self.wp_device) as cap:
+                        fn()
+                    self._graphs[name] = cap.graph
+                except Exception as err:  # pragma: no cover - depends on the driver
+                    warnings.warn(f"CUDA graph capture of {name!r} failed ({err}); running it eagerly")
+        wp.synchronize_device(self.wp_device)
+
+    def _check_graphs(self):  # pragma: no cover - CUDA only
+        """One host sync at start-up: the physics graph must advance time by ``decimation``
+        steps and the reset graph must bring it back to 0 (an empty capture would do neither)."""
+        t0 = self.time.clone()
+        self._run("physics")
+        advanced = torch.allclose(self.time - t0, torch.full_like(t0, self.dt), rtol=1e-4, atol=1e-6)
+        self.reset_mask.fill_(True)
+        self._run("reset")
+        back = bool((self.time == 0).all())
+        if not (advanced and back):
+            warnings.warn(f"CUDA graphs of the physics ({'ok' if advanced else 'time did not advance'}) or the "
+                          f"reset ({'ok' if back else 'time not reset'}) are wrong; running every entry point eagerly")
+            self._graphs.clear()
 
     def _run(self, name: str):
         with self._stream():

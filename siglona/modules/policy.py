@@ -73,7 +73,9 @@ from tensordict.nn import (
 )
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
+from torch import distributions as D
 from torchrl.modules import GRUModule, IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions.continuous import SafeTanhTransform, _PatchedAffineTransform, _PatchedComposeTransform
 
 from .encoders import (
     ENCODERS,
@@ -94,6 +96,7 @@ __all__ = [
     "export_actor",
     "ExportedActor",
     "ActorHead",
+    "BoundedTanhNormal",
 ]
 
 DISTRIBUTIONS = ("tanh_normal", "normal")
@@ -284,6 +287,28 @@ def _action_bounds(action_spec: Any, device: Any) -> tuple[torch.Tensor, torch.T
     return low, high
 
 
+class BoundedTanhNormal(TanhNormal):
+    """torchrl's ``TanhNormal`` for bounds fixed when the policy is built, without host syncs.
+
+    ``TanhNormal.__init__`` reads ``(high > low).all()`` and ``(high != 1).any()`` back to the
+    host on every construction, i.e. twice per collection step and per loss minibatch on CUDA.
+    Here the bounds are checked once (:func:`_action_bounds`) and the distribution is built the
+    same way as torchrl builds it for non-trivial bounds: a (safe) tanh, then the affine map of
+    ``[-1, 1]`` onto ``[low, high]``.
+    """
+
+    def __init__(self, loc, scale, low, high, upscale=5.0, event_dims=None, tanh_loc=False, safe_tanh=True):
+        self.non_trivial_max = self.non_trivial_min = True
+        self.tanh_loc = tanh_loc
+        self._event_dims = min(1, loc.ndim) if event_dims is None else event_dims
+        self.device = loc.device
+        self.upscale = upscale
+        self.low, self.high = low, high
+        tanh = SafeTanhTransform() if safe_tanh else D.TanhTransform()
+        self._t = _PatchedComposeTransform([tanh, _PatchedAffineTransform(loc=(high + low) / 2, scale=(high - low) / 2)])
+        self.update(loc, scale)
+
+
 # ---------------------------------------------------------------------------------------
 # modules
 # ---------------------------------------------------------------------------------------
@@ -458,7 +483,7 @@ def build_policy(
     actor_modules += [actor_enc, TensorDictModule(head, in_keys=[ACTOR_FEATURE_KEY], out_keys=["loc", "scale"])]
     if c["distribution"] == "tanh_normal":
         low, high = _action_bounds(action_spec, device)
-        dist_class, dist_kwargs = TanhNormal, {"low": low, "high": high}
+        dist_class, dist_kwargs = BoundedTanhNormal, {"low": low, "high": high}
     else:
         dist_class, dist_kwargs = IndependentNormal, {}
     actor = ProbabilisticActor(
@@ -609,7 +634,7 @@ def export_actor(actor: ProbabilisticActor) -> ExportedActor:
         input_keys, stats = list(enc.data_keys), None
     dist_module = actor.module[-1]
     dist_class = dist_module.distribution_class
-    if dist_class is TanhNormal:
+    if issubclass(dist_class, TanhNormal):
         kw = dist_module.distribution_kwargs
         low = torch.as_tensor(kw.get("low", -1.0), dtype=torch.float32).clone()
         high = torch.as_tensor(kw.get("high", 1.0), dtype=torch.float32).clone()
