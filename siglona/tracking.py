@@ -70,7 +70,7 @@ def _quat_rotate_inv(q, v):
 
 @torch.no_grad()
 def mujoco_c_tracking(controller, episodes: int, seconds: float, settle: float, seed: int = 0):
-    """The same controller stepping MuJoCo's C engine (no randomisation, no observation noise)."""
+    """The same controller (on the CPU) stepping MuJoCo's C engine (no randomisation, no observation noise)."""
     pc = ProprioConfig(**controller.meta.get("proprio", {}))
     robot = RobotConfig()
     m = build_go2_model(robot)
@@ -96,7 +96,7 @@ def mujoco_c_tracking(controller, episodes: int, seconds: float, settle: float, 
                                     d.qvel[6:18] * pc.joint_vel_scale, last])
             hist = np.tile(frame, (pc.history, 1)) if hist is None else np.vstack([hist[1:], frame])
             obs = torch.as_tensor(hist.reshape(1, -1), dtype=torch.float32)
-            act = controller(obs.to(next(controller.parameters()).device)).cpu().numpy()[0]
+            act = controller(obs).cpu().numpy()[0]
             d.ctrl[:] = default + scale * act
             for _ in range(4):
                 mujoco.mj_step(m, d)

@@ -169,6 +169,12 @@ def _unit(v: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
     return torch.where(n > torch.finfo(v.dtype).tiny, v / n.clamp_min(torch.finfo(v.dtype).tiny), fallback)
 
 
+def _det3(M: torch.Tensor) -> torch.Tensor:
+    """Determinant of ``[..., 3, 3]`` matrices by cofactors (element-wise; no LU, no error flag)."""
+    r0, r1, r2 = M.unbind(-2)
+    return (r0 * torch.linalg.cross(r1, r2)).sum(-1)
+
+
 def _eig3_closed_form(A: torch.Tensor):
     eye = torch.eye(3, dtype=A.dtype, device=A.device)
     tiny = torch.finfo(A.dtype).tiny
@@ -178,7 +184,7 @@ def _eig3_closed_form(A: torch.Tensor):
     B = A - q[..., None, None] * eye
     p = ((B * B).sum((-2, -1)) / 6.0).sqrt()
     C = B / p.clamp_min(tiny)[..., None, None]
-    r = (torch.linalg.det(C) / 2.0).clamp(-1.0, 1.0)
+    r = (_det3(C) / 2.0).clamp(-1.0, 1.0)
     phi = torch.acos(r) / 3.0
     # The eigenvalue farthest from the other two: the largest when r >= 0, else the smallest.
     beta = torch.where(r >= 0, 2.0 * torch.cos(phi), 2.0 * torch.cos(phi + 2.0 * math.pi / 3.0))
