@@ -1,5 +1,5 @@
 # Device call 2 (same warm machine, or a fresh one with CONTROLLER carried in): SigLoMa training to
-# a deadline with the trained controller, then the throughput table.
+# a deadline with the trained controller, then the throughput table (BENCH_JSON=1: also as JSON).
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-570}
 CONTROLLER=${CONTROLLER:-/tmp/loco/controller.pt}
@@ -11,6 +11,6 @@ echo "== siglona exit $? at $(el)s" >> $L
 tail -30 $OUT/sig_train.txt >> $L
 mkdir -p $OUT/sig && cp /tmp/sig/checkpoint.pt /tmp/sig/metrics.jsonl $OUT/sig/ 2>>$L
 timeout $(( LIMIT - $(el) - 5 )) python -m siglona.bench --nworld 4096 --rows physics loco_env siglona_env siglona_tf \
-  --steps 50 --controller $CONTROLLER --json $OUT/bench.json 2>&1 | filt | tail -12 >> $L
+  --steps 50 --controller $CONTROLLER ${BENCH_JSON:+--json $OUT/bench.json} 2>&1 | filt | tail -12 >> $L
 echo "== all done at $(el)s" >> $L
 tail -c 11000 $L
