@@ -1,7 +1,7 @@
 # Shared setup of the device scripts (sourced): environment, timer, log, output filter.
 set -o pipefail
 export PYTHONPATH=/tmp/site:$PWD MENAGERIE_ROOT=$PWD/.menagerie SIGLONA_OBJECTS=$PWD/.objects \
-  WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 WANDB_MODE=disabled
+  WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 WANDB_MODE=disabled MUJOCO_GL=disable
 T0=$(date +%s)
 L=$OUT/log.txt
 el() { echo $(( $(date +%s) - T0 )); }
