@@ -182,6 +182,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
         if cfg.task.objects.get("objects_dir"):
             tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
         tcfg.task.asc.enabled = False
+        tcfg.task.stagger_start = False  # every trial a whole episode
         env = make_siglona_env(tcfg, device)
         policy, parts, train_cfg, _ = load_policy_from_checkpoint(ckpt, env, device)
         for t in parts.make_primers() if parts.recurrent else []:

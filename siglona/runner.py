@@ -77,6 +77,7 @@ def _video_callback(cfg, lcfg, logger, parts, device):
         if "env" not in state:
             vcfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
             vcfg.env.num_envs = 1
+            vcfg.task.stagger_start = False
             state["env"] = make_siglona_env(vcfg, device)
             for t in parts.make_primers() if parts.recurrent else []:
                 state["env"].append_transform(t)

@@ -151,7 +151,7 @@ def test_runner_reproduces_the_transformed_env_actions():
     from siglona.modules import build_policy, export_actor
     from siglona.pipeline import make_siglona_env
 
-    cfg = _siglona_cfg(["perception.measurement.random_phase=false"])
+    cfg = _siglona_cfg(["perception.measurement.random_phase=false", "task.stagger_start=false"])  # one whole episode
     env = make_siglona_env(cfg, "cpu")
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     with torch.no_grad():

@@ -12,11 +12,13 @@ from siglona.pipeline import make_siglona_env
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
-def _env(mode, extra=()):
+def _env(mode, extra=(), stagger=False):
+    # stagger_start off by default: the rate tests count steps within one episode per world
     torch.manual_seed(0)  # env.rollout's random actions
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=["device=cpu", "env.num_envs=4", "task.base=ideal",
-                                            "task.objects.variants=1", f"perception={mode}", *extra])
+                                            "task.objects.variants=1", f"perception={mode}",
+                                            f"task.stagger_start={str(stagger).lower()}", *extra])
     return make_siglona_env(cfg, "cpu")
 
 
@@ -63,3 +65,24 @@ def test_sim50_delay_is_at_most_50ms():
     env.reset()
     # U(0, 50 ms) rounded to 20 ms steps: 0, 1 or 2 steps of delay
     assert set(noise.delay_steps.tolist()) <= {0, 1, 2}
+
+
+@pytest.mark.parametrize("stagger", [True, False])
+def test_first_episodes_staggered_and_not_counted(stagger):
+    # 0.4 s episodes = 20 steps. With stagger_start the first episode of each world ends after a
+    # random number of steps and is left out of the statistics; every later one is counted.
+    env = _env("sim50", ["env.num_envs=32", "task.episode_s=0.4"], stagger=stagger)
+    td = env.rollout(45, break_when_any_done=False)
+    done = td["next", "done"].squeeze(-1)  # [32, 45]
+    first_end = done.float().argmax(1)  # step index of each world's first done
+    assert done.any(1).all()
+    later = done.sum() - 32  # dones after each world's first one
+    stats = env.base_env.pop_stats()
+    if stagger:
+        assert len(set(first_end.tolist())) > 5  # the first episodes end at many different steps
+        assert stats["episodes"] == pytest.approx(float(later))
+    else:
+        assert stats["episodes"] == pytest.approx(float(done.sum()))
+        # nothing terminates early here unless it succeeded or fell: timeouts all at step 19
+        truncated = td["next", "truncated"].squeeze(-1)
+        assert (truncated[:, 19] | done[:, :19].any(1)).all()

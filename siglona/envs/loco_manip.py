@@ -77,6 +77,11 @@ class LocoManipConfig:
     device: str = "cuda"
     episode_s: float = 6.0
     success_hold_s: float = 1.0
+    # The first episode of each world ends after a random number of steps (uniform in
+    # [1, episode length]) and counts in neither the statistics nor the curriculum, so that the
+    # worlds do not all time out in one burst every episode length (which would swing the
+    # curriculum's running success rate). Off for evaluation.
+    stagger_start: bool = True
     action_clip: tuple[float, float, float, float] = (0.5, 0.5, 0.5, math.pi / 6)
     action_bound_scale: float = 1.5
     base: str = "go2"               # go2 (simulated, default) | ideal (unit tests only)
@@ -172,6 +177,10 @@ class LocoManipEnv(EnvBase):
         self.last_action = z(n, 4)
         self.hold = z(n, dtype=torch.long)
         self.step_count = z(n, dtype=torch.long)
+        # Per-world step limit of the current episode and whether the episode counts (see
+        # LocoManipConfig.stagger_start).
+        self.ep_limit = torch.full((n,), self.max_steps, dtype=torch.long, device=dev)
+        self.counted = torch.ones(n, dtype=torch.bool, device=dev)
         self.init_state = z(n, INIT_STATE_DIM)
         self.init_mode = z(n, dtype=torch.long)
         self.ep_terms = z(n, len(self.term_names))
@@ -179,6 +188,9 @@ class LocoManipEnv(EnvBase):
         self._stats = self._zero_stats()
         self._make_specs()
         self.set_seed(seed)
+        if cfg.stagger_start:
+            self.ep_limit = torch.randint(1, self.max_steps + 1, (n,), device=dev, generator=self.gen)
+            self.counted.fill_(False)
 
     # -- specs ---------------------------------------------------------------------------------
     def _make_specs(self):
@@ -361,6 +373,7 @@ class LocoManipEnv(EnvBase):
         self.ep_terms.masked_fill_(m1, 0.0)
         self.hold.masked_fill_(mask, 0)
         self.step_count.masked_fill_(mask, 0)
+        self.ep_limit.masked_fill_(mask & self.counted, self.max_steps)
         obs = self._observe(self._state())
         false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
         return TensorDict({**obs, "success": false.clone(), "done": false,
@@ -377,7 +390,7 @@ class LocoManipEnv(EnvBase):
         succeeded = self.hold >= self.hold_steps
         fell = self.base.fell()
         terminated = succeeded | fell
-        truncated = (self.step_count >= self.max_steps) & ~terminated
+        truncated = (self.step_count >= self.ep_limit) & ~terminated
         s.update(action=action, action_clipped=clipped, last_action=self.last_action,
                  v_base=s["lin_vel_b"][:, 0:2],
                  out_of_fov=~s["visible"])
@@ -388,8 +401,10 @@ class LocoManipEnv(EnvBase):
         self.last_action.copy_(action)
         done = terminated | truncated
         failed = fell | (truncated & is_failure(s["err"], self.cfg.geometry))
-        self.asc.record(done, succeeded, failed, self.init_state)
-        self._record(done, succeeded, failed)
+        counted = done & self.counted
+        self.asc.record(counted, succeeded, failed, self.init_state)
+        self._record(counted, succeeded, failed)
+        self.counted |= done
         obs = self._observe(s)
         return TensorDict({
             **obs, "reward": terms.sum(-1, keepdim=True), "success": succeeded.unsqueeze(-1),
