@@ -13,6 +13,7 @@ eval:
   seed: 0
   deterministic: true
   wandb_table: true
+  controller: null    # low-level controller (null: the one each checkpoint was trained with)
 
 hydra:
   run:

@@ -34,6 +34,8 @@ class EvalConfig:
     seed: int = 0
     deterministic: bool = True
     wandb_table: bool = True
+    # Low-level controller of the evaluation; None: the file each checkpoint was trained with.
+    controller: str | None = None
 
     def __post_init__(self):
         if self.runs <= 0 or self.trials <= 0:
@@ -183,6 +185,12 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
             tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
         tcfg.task.asc.enabled = False
         tcfg.task.stagger_start = False  # every trial a whole episode
+        if ecfg.controller is not None:
+            tcfg.task.controller = ecfg.controller
+        elif tcfg.task.controller != "default" and not Path(str(tcfg.task.controller)).is_file():
+            raise FileNotFoundError(
+                f"{ckpt} was trained with the controller {tcfg.task.controller}, which is not on this "
+                "machine: pass eval.controller=<file> (or eval.controller=default for the shipped one)")
         env = make_siglona_env(tcfg, device)
         policy, parts, train_cfg, _ = load_policy_from_checkpoint(ckpt, env, device)
         for t in parts.make_primers() if parts.recurrent else []:

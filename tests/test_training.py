@@ -215,3 +215,37 @@ def test_slurm_launcher_config_composes():
         cfg = compose("config", overrides=["hydra/launcher=slurm", "+experiment=siglona"], return_hydra_config=True)
     assert cfg.hydra.launcher.gpus_per_node == 1
     assert cfg.hydra.launcher._target_.endswith("SlurmLauncher")
+
+
+@pytest.mark.needs_go2
+def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
+    # A checkpoint trained with a controller file that this machine lacks: evaluate.py says so
+    # and names eval.controller; with it, table 1's bookkeeping runs end to end.
+    import shutil
+
+    from siglona.evaluation import evaluate
+    from siglona.runner import train
+
+    moved = tmp_path / "ctrl" / "controller.pt"
+    moved.parent.mkdir()
+    shutil.copy(controller_run / "controller.pt", moved)
+    gone = tmp_path / "elsewhere.pt"
+    shutil.copy(moved, gone)
+    cfg = _cfg(["+experiment=siglona", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
+                "algo.max_iterations=1", "logger.backends=[csv]", f"task.controller={gone}",
+                "task.objects.variants=1"])
+    train(cfg, tmp_path / "run")
+    gone.unlink()
+    overrides = ["device=cpu", f"eval.checkpoints=[{tmp_path / 'run' / 'checkpoint.pt'}]", "eval.runs=1",
+                 "eval.trials=2", "eval.objects=[cuboid,sphere]", "eval.wandb_table=false", "logger.backends=[csv]"]
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        ecfg = compose("evaluate", overrides=overrides)
+        ecfg_ctrl = compose("evaluate", overrides=overrides + [f"eval.controller={moved}"])
+    with pytest.raises(FileNotFoundError, match="eval.controller"):
+        evaluate(ecfg, tmp_path / "ev")
+    rows = evaluate(ecfg_ctrl, tmp_path / "ev")
+    (row,) = rows.values()
+    assert set(row) == {"cuboid", "sphere"}
+    for res in row.values():
+        assert len(res["runs"]) == 1 and res["runs"][0] in (0.0, 50.0, 100.0)
+    assert (tmp_path / "ev" / "table.md").is_file()
