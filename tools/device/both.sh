@@ -3,5 +3,5 @@
 # tracking.json, sig_train.txt, sig/{checkpoint.pt,metrics.jsonl}.
 here="$(dirname "$0")"
 LIMIT=${LOCO_S:-330} bash "$here/loco.sh" > /dev/null
-[ -f /tmp/loco/controller.pt ] && LIMIT=${SIG_S:-240} BENCH_S=${BENCH_S:-60} bash "$here/siglona.sh" > /dev/null
+[ -f /tmp/loco/controller.pt ] && CONTROLLER=/tmp/loco/controller.pt LIMIT=${SIG_S:-240} BENCH_S=${BENCH_S:-60} bash "$here/siglona.sh" > /dev/null
 tail -c 11000 "$OUT/log.txt"

@@ -1,10 +1,11 @@
-# Device call 2 (same warm machine, or a fresh one with CONTROLLER carried in): SigLoMa training to
-# a deadline with the trained controller, then the throughput table (BENCH_JSON=1: also as JSON).
+# SigLoMa training to a deadline (LIMIT s for the whole call), then the throughput table
+# (BENCH_JSON=1: also as JSON). CONTROLLER: the low-level controller (default: the shipped one);
+# RESUME: a checkpoint to continue (e.g. /tmp/sig/checkpoint.pt on the same warm machine).
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-570}
-CONTROLLER=${CONTROLLER:-/tmp/loco/controller.pt}
+CONTROLLER=${CONTROLLER:-default}
 BENCH_S=${BENCH_S:-100}
-python train.py +experiment=siglona task.controller=$CONTROLLER ${SIG_ARGS:-} \
+python train.py +experiment=siglona task.controller=$CONTROLLER ${RESUME:+resume=$RESUME} ${SIG_ARGS:-} \
   algo.deadline=$(( T0 + LIMIT - BENCH_S - 20 )) algo.log_every=10 algo.save_every=25 logger.video_every=0 \
   hydra.run.dir=/tmp/sig hydra.output_subdir=null logger.backends=[csv] 2>&1 | filt > $OUT/sig_train.txt
 echo "== siglona exit $? at $(el)s" >> $L
