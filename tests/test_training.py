@@ -249,3 +249,13 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
     for res in row.values():
         assert len(res["runs"]) == 1 and res["runs"][0] in (0.0, 50.0, 100.0)
     assert (tmp_path / "ev" / "table.md").is_file()
+
+
+def test_commit_override(monkeypatch):
+    from siglona.runner import git_commit
+
+    monkeypatch.delenv("SIGLONA_COMMIT", raising=False)
+    here = git_commit()
+    assert here != "abc1234"
+    monkeypatch.setenv("SIGLONA_COMMIT", "abc1234")
+    assert git_commit() == "abc1234"

@@ -3,6 +3,7 @@ set -o pipefail
 export PYTHONPATH=/tmp/site:$PWD MENAGERIE_ROOT=$PWD/.menagerie SIGLONA_OBJECTS=$PWD/.objects \
   WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 WANDB_MODE=disabled MUJOCO_GL=disable
 T0=$(date +%s)
+[ -n "$SIGLONA_COMMIT" ] || echo "SIGLONA_COMMIT is not set: run files will name the git metadata of the copied tree" >> $OUT/log.txt
 L=$OUT/log.txt
 el() { echo $(( $(date +%s) - T0 )); }
 filt() { grep --line-buffered -v "^Module .* load on device\|took .*ms"; }
