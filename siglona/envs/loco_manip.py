@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
+from .batched import BatchedEnv
 from .curriculum import INIT_NEAR, INIT_REPLAY, ActiveSamplingCurriculum, ASCConfig
 from .go2 import RandomizationConfig
 from .object_bank import ObjectBank, ObjectSetConfig
@@ -115,7 +115,7 @@ INIT_STATE_DIM = 8
 MIN_VISIBLE = 10  # visible points for the target to count as in view (as SigmaPointTransform's default)  # object index, object x, y, yaw, up-axis, robot x, y, yaw
 
 
-class LocoManipEnv(EnvBase):
+class LocoManipEnv(BatchedEnv):
     """Batched SigLoMa task as a TorchRL env.
 
     Keys written: ``"points_c"`` / ``"normals_c"`` [N, P, 3] (object surface in the camera frame,
@@ -127,7 +127,6 @@ class LocoManipEnv(EnvBase):
     clip of paper table 6; the env clips it and r_limit penalises the excess.
     """
 
-    batch_locked = True
 
     def __init__(self, cfg: LocoManipConfig, seed: int = 0, controller=None):
         self.cfg = cfg
@@ -208,17 +207,7 @@ class LocoManipEnv(EnvBase):
         )
         self.action_spec = Bounded(-bound.expand(n, 4), bound.expand(n, 4), (n, 4), device=dev)
         self.reward_spec = Unbounded((n, 1), device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
-            shape=(n,), device=dev,
-        )
-
-    def _set_seed(self, seed: int | None):
-        self.gen = torch.Generator(device=self.device)
-        self.gen.manual_seed(int(seed) if seed is not None else 0)
-        return seed
+        self.done_spec = self._make_done_spec(n)
 
     def _rand(self, *shape):
         return torch.rand(*shape, device=self.device, generator=self.gen)

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.data import Composite, Unbounded
 
+from .batched import BatchedEnv
 from .go2 import Go2, InitConfig, ProprioConfig, ProprioHistory, RandomizationConfig
 from .robot import RobotConfig
 from .sim import SimConfig
@@ -157,7 +157,7 @@ REWARD_TERMS = {f.__name__: f for f in (
     joint_acc, action_rate, feet_air_time, collisions, joint_limits, stand_still, termination)}
 
 
-class LocomotionEnv(EnvBase):
+class LocomotionEnv(BatchedEnv):
     """Batched Go2 command tracking on MuJoCo Warp, as a TorchRL env.
 
     Keys written: ``"policy_obs"`` [N, 5 * 46] (proprioceptive history), ``"critic_obs"`` [N, 60]
@@ -170,7 +170,6 @@ class LocomotionEnv(EnvBase):
         >>> td = env.rollout(10)
     """
 
-    batch_locked = True
 
     def __init__(self, cfg: LocomotionConfig, seed: int = 0):
         self.cfg = cfg
@@ -214,17 +213,7 @@ class LocomotionEnv(EnvBase):
         )
         self.action_spec = Unbounded((n, 12), device=dev)
         self.reward_spec = Unbounded((n, 1), device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
-            shape=(n,), device=dev,
-        )
-
-    def _set_seed(self, seed: int | None):
-        self.gen = torch.Generator(device=self.device)
-        self.gen.manual_seed(int(seed) if seed is not None else 0)
-        return seed
+        self.done_spec = self._make_done_spec(n)
 
     # -- commands ------------------------------------------------------------------------------
     def _resample_commands(self, mask: torch.Tensor):
