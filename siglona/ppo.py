@@ -46,6 +46,11 @@ class PPOConfig:
     save_every: int = 100
     log_every: int = 1
     print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
+    # torch.compile the loss (forward and backward) of each minibatch; the optimiser step stays
+    # eager so that learning-rate changes do not recompile. compile_mode None: "reduce-overhead"
+    # (CUDA graphs) on CUDA, "default" on CPU. Not for recurrent (gru) policies.
+    compile: bool = False
+    compile_mode: str | None = None
 
     def __post_init__(self):
         for name in ("steps_per_env", "num_minibatches", "epochs", "max_iterations", "save_every",
@@ -58,6 +63,8 @@ class PPOConfig:
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
             raise ValueError(f"algo.gamma must lie in (0, 1] and algo.lmbda in [0, 1], got "
                              f"{self.gamma}, {self.lmbda}")
+        if self.compile_mode not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
+            raise ValueError(f"algo.compile_mode must be a torch.compile mode or null, got {self.compile_mode!r}")
         if self.loss_critic_type not in ("l1", "l2", "smooth_l1"):
             raise ValueError(f"algo.loss_critic_type must be l1, l2 or smooth_l1, got {self.loss_critic_type!r}")
 
@@ -121,7 +128,14 @@ class PPO:
         self.rollout_policy = getattr(parts, "rollout_policy", None) or self.actor
         self.lr = cfg.lr
         params = list(self.loss.parameters())
-        self.optim = torch.optim.Adam(params, lr=self.lr)
+        # one fused kernel for the whole parameter update on CUDA
+        self.optim = torch.optim.Adam(params, lr=self.lr, fused=torch.device(self.device).type == "cuda")
+        self._loss_fn = self.loss
+        if cfg.compile:
+            if self.recurrent:
+                raise ValueError("algo.compile does not support recurrent (gru) policies")
+            mode = cfg.compile_mode or ("reduce-overhead" if torch.device(self.device).type == "cuda" else "default")
+            self._loss_fn = torch.compile(self.loss, mode=mode)
         # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
         if self.recurrent:
             size, self.minibatch = self.num_envs, max(1, self.num_envs // cfg.num_minibatches)
@@ -222,7 +236,7 @@ class PPO:
             for _ in range(len(self.buffer) // self.minibatch):
                 mb = self.buffer.sample()
                 with self._recurrent_mode():
-                    out = self.loss(mb)
+                    out = self._loss_fn(mb)
                 total = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
                     total = total + out["loss_entropy"]

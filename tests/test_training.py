@@ -259,3 +259,35 @@ def test_commit_override(monkeypatch):
     assert here != "abc1234"
     monkeypatch.setenv("SIGLONA_COMMIT", "abc1234")
     assert git_commit() == "abc1234"
+
+
+def test_compiled_loss_gives_the_eager_update():
+    # algo.compile: the same PPO update as eager (same batch, same minibatch order), to float32
+    # round-off. Without the entropy bonus: compiled, torchrl estimates the entropy by sampling
+    # (drawing from the global RNG, which would change the minibatch order).
+    torch.manual_seed(0)
+    env = PointMass(n=32)
+    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [32], "critic_hidden": [32],
+              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    spec = dict(observation_spec=env.observation_spec)
+    parts_a = build_policy(policy, env.action_spec, **spec)
+    parts_b = build_policy(policy, env.action_spec, **spec)
+    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
+    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
+    with torch.no_grad():
+        batch = env.rollout(8, parts_a.actor, break_when_any_done=False, auto_reset=True)
+    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, normalize_advantage=True, entropy_coeff=0.0)
+    eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_eager", progress=False)
+    comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_comp", progress=False)
+    assert comp._loss_fn is not comp.loss
+    torch.manual_seed(1)
+    logs_a = eager._update(batch.clone())
+    torch.manual_seed(1)
+    logs_b = comp._update(batch.clone())
+    for k in ("loss_objective", "loss_critic"):
+        torch.testing.assert_close(logs_b[k], logs_a[k], rtol=1e-4, atol=1e-5)
+    for (name, a), b in zip(parts_a.actor.state_dict().items(), parts_b.actor.state_dict().values()):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=name)
+    moved = any(not torch.equal(a, b) for a, b in zip(parts_a.actor.state_dict().values(),
+                                                      build_policy(policy, env.action_spec, **spec).actor.state_dict().values()))
+    assert moved

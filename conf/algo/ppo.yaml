@@ -21,3 +21,5 @@ max_minutes: null
 deadline: null      # Unix time at which to stop (wall-clock limit of a job)
 save_every: 100
 log_every: 1
+compile: false      # torch.compile the loss (forward + backward) of each minibatch
+compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
