@@ -1,0 +1,97 @@
+"""Torch ops (≈ kernel launches on CUDA) per env step and per PPO minibatch, by source function.
+
+On a GPU the batched step is bound by launches and Python, not by arithmetic, so the op count is a
+device-independent measure of that overhead (one caveat: on the CPU ``clip_grad_norm_`` and Adam
+loop over the parameters, on CUDA they use foreach / fused kernels). Runs on the CPU:
+
+    python benchmarks/op_counts.py [--top 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import traceback
+from pathlib import Path
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class OpCounter(TorchDispatchMode):
+    """Counts aten ops, attributed to the innermost siglona function on the stack."""
+
+    def __init__(self):
+        super().__init__()
+        self.total = 0
+        self.where = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.total += 1
+        frames = [f for f in traceback.extract_stack(limit=40)
+                  if "/siglona/" in f.filename and "site-packages" not in f.filename]
+        self.where[f"{frames[-1].filename.split('/siglona/')[-1]}:{frames[-1].name}" if frames else "torchrl / tensordict"] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count(fn):
+    with OpCounter() as c:
+        fn()
+    return c
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--top", type=int, default=8)
+    ap.add_argument("--num-envs", type=int, default=64)
+    args = ap.parse_args()
+    from hydra import compose, initialize_config_dir
+
+    from siglona.config import from_dict, to_container
+    from siglona.modules import build_policy
+    from siglona.ppo import PPO, PPOConfig
+    from siglona.runner import make_env
+
+    rows = []
+    for task, ov in [("locomotion", ["task=locomotion"]), ("siglona", ["+experiment=siglona"])]:
+        with initialize_config_dir(str(ROOT / "conf"), version_base=None):
+            cfg = compose("config", ["device=cpu", f"env.num_envs={args.num_envs}", *ov])
+        env = make_env(cfg, "cpu")
+        parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+        pc = from_dict(PPOConfig, to_container(cfg.algo), "algo")
+        ppo = PPO(env, parts, pc, run_dir=Path("/tmp") / "siglona_op_counts", progress=False)
+        td = env.reset()
+        with torch.no_grad():
+            td = parts.actor(td)
+            env.step(td.clone())
+            step = count(lambda: env.step(td.clone()))
+            act = count(lambda: parts.actor(td.clone()))
+            batch = env.rollout(pc.steps_per_env, parts.actor, break_when_any_done=False, auto_reset=True)
+            ppo.gae(batch)
+        mb = batch.reshape(-1)[: max(1, batch.numel() // pc.num_minibatches)]
+
+        def minibatch():
+            out = ppo.loss(mb)
+            total = out["loss_objective"] + out["loss_critic"] + out.get("loss_entropy", 0.0)
+            ppo.optim.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(ppo.loss.parameters(), pc.max_grad_norm)
+
+        upd = count(minibatch)
+        rows.append((task, step, act, upd))
+        env.close()
+
+    print("| task | env step (with transforms) | policy forward | PPO minibatch (loss + backward + clip) |")
+    print("|---|---|---|---|")
+    for task, step, act, upd in rows:
+        print(f"| {task} | {step.total} | {act.total} | {upd.total} |")
+    for task, step, _, _ in rows:
+        print(f"\n{task} env step, top sources:")
+        for where, n in step.where.most_common(args.top):
+            print(f"  {n:5d}  {where}")
+
+
+if __name__ == "__main__":
+    main()
