@@ -302,6 +302,11 @@ class ProprioHistory:
         return self.cfg.history * PROPRIO_FRAME
 
     def frame(self, commands: torch.Tensor, last_action: torch.Tensor, gen: torch.Generator | None) -> torch.Tensor:
+        """One observation frame; with observation noise when it is on and ``gen`` is given."""
+        return self.add_noise(self.clean_frame(commands, last_action), gen)
+
+    def clean_frame(self, commands: torch.Tensor, last_action: torch.Tensor) -> torch.Tensor:
+        """The frame without observation noise (non-finite entries zeroed)."""
         r, c = self.robot, self.cfg
         parts = [
             r.ang_vel_b * c.ang_vel_scale,
@@ -311,11 +316,14 @@ class ProprioHistory:
             r.joint_vel * c.joint_vel_scale,
             last_action,
         ]
-        frame = torch.cat(parts, -1)
-        if c.noise and gen is not None:
-            noise = 2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1
-            frame = frame + self.noise_scale * noise
-        return torch.nan_to_num(frame, nan=0.0, posinf=0.0, neginf=0.0)
+        return torch.nan_to_num(torch.cat(parts, -1), nan=0.0, posinf=0.0, neginf=0.0)
+
+    def add_noise(self, frame: torch.Tensor, gen: torch.Generator | None) -> torch.Tensor:
+        """``frame`` plus uniform observation noise (unchanged when noise is off or ``gen`` is None)."""
+        if not self.cfg.noise or gen is None:
+            return frame
+        noise = 2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1
+        return frame + self.noise_scale * noise
 
     def push(self, frame: torch.Tensor) -> torch.Tensor:
         """Append a frame for every world (oldest dropped); returns the flat history."""

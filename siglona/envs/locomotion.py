@@ -228,10 +228,9 @@ class LocomotionEnv(BatchedEnv):
         self.cmd_timer.copy_(torch.where(mask, steps, self.cmd_timer))
 
     # -- observations --------------------------------------------------------------------------
-    def _critic_obs(self, contacts) -> torch.Tensor:
+    def _critic_obs(self, contacts, frame: torch.Tensor) -> torch.Tensor:
         r = self.robot
-        v_heading, _ = r.heading_velocity()
-        frame = self.proprio.frame(self.commands, self.last_action, None)
+        v_heading, _ = r.heading_velocity()  # after this step's push
         obs = torch.cat([
             frame, v_heading, r.lin_vel_w[:, 2:3], r.base_pos[:, 2:3], contacts["feet"].float(),
             r.friction.unsqueeze(-1), r.added_mass.unsqueeze(-1), self.air_time,
@@ -239,12 +238,14 @@ class LocomotionEnv(BatchedEnv):
         return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
 
     def _observe(self, contacts, reset: torch.Tensor | None) -> dict:
-        """Observations; at a (partial) reset only the worlds in ``reset`` restart their history."""
-        frame = self.proprio.frame(self.commands, self.last_action, self.gen)
+        """Observations; at a (partial) reset only the worlds in ``reset`` restart their history.
+        The critic sees the same frame without the observation noise."""
+        clean = self.proprio.clean_frame(self.commands, self.last_action)
+        frame = self.proprio.add_noise(clean, self.gen)
         hist = self.proprio.push(frame) if reset is None else self.proprio.refill(frame, reset)
         return {
             "policy_obs": hist.clone(),
-            "critic_obs": self._critic_obs(contacts),
+            "critic_obs": self._critic_obs(contacts, clean),
             "commands": self.commands.clone(),
         }
 
