@@ -139,12 +139,14 @@ class WarpSim:
     def _compile_parallel(self):
         """Compile the kernels of the physics pipeline on several threads.
 
-        Warp compiles a module when it is first launched, one after the other; ``mjw.step`` needs
-        hundreds. Here each stage of the pipeline runs once on its own one-world copy of the data,
-        each stage on a thread of a pool, so the (GIL-free) native compiles overlap. The results of
-        these runs are thrown away; what stays is the compiled modules (in memory and in Warp's
-        kernel cache), which the serial warm-up then finds. A stage that fails here is compiled by
-        the warm-up instead.
+        Warp compiles a module when it is first launched, one after the other; the Go2's pipeline
+        needs 56 on an H100. Here each stage of the pipeline runs once on its own one-world copy
+        of the data, each stage on a thread of a pool, so that native compiles (which Warp runs
+        without the GIL) can overlap. On Warp's CPU device they were measured not to, hence the
+        serial default there; the gain on CUDA is not yet measured. The results of these runs are
+        thrown away; what stays is the compiled modules (in memory and in Warp's kernel cache),
+        which the serial warm-up then finds. A stage that fails here is compiled by the warm-up
+        instead.
         """
         workers = int(self.cfg.compile_workers)
         if workers == -1:
