@@ -2,7 +2,8 @@
 # Also checks whether torch.linalg.eigh synchronises (the reason for siglona's own eigensolver).
 import time, torch
 from tensordict import TensorDict
-from siglona.transforms import *
+from siglona.transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement, SigmaPointNoise,
+                                SigmaPointTransform)
 from siglona.transforms._geometry import symmetric_eig3
 dev = "cuda"
 # 1) does torch.linalg.eigh sync on CUDA?

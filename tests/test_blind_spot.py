@@ -78,12 +78,19 @@ VALID = np.array(
 )
 
 
-def test_carried_points_equal_numpy_ego_motion_without_drift():
-    rng = np.random.default_rng(0)
+def measured_sequence(seed):
+    """Camera poses and Sigma Point measurements over the VALID pattern; invalid measurements
+    are zeros, as SigmaPointTransform writes them. ``(steps, B, T, pts)``."""
+    rng = np.random.default_rng(seed)
     steps, B = VALID.shape
     T = random_poses(rng, steps, B)
     pts = rng.normal(size=(steps, B, 7, 3))
-    pts[~VALID] = 0.0  # invalid measurements are zeros, as SigmaPointTransform writes them
+    pts[~VALID] = 0.0
+    return steps, B, T, pts
+
+
+def test_carried_points_equal_numpy_ego_motion_without_drift():
+    steps, B, T, pts = measured_sequence(0)
     t = BlindSpotDrift(enabled=False, blind_key="blind", seen_key="seen")
     outs = run_sequence(t, pts, VALID, T)
     for b in range(B):
@@ -104,11 +111,7 @@ def test_carried_points_equal_numpy_ego_motion_without_drift():
 
 
 def test_drift_is_one_bounded_vector_per_env_and_resets_on_recovery():
-    rng = np.random.default_rng(1)
-    steps, B = VALID.shape
-    T = random_poses(rng, steps, B)
-    pts = rng.normal(size=(steps, B, 7, 3))
-    pts[~VALID] = 0.0
+    steps, B, T, pts = measured_sequence(1)
     carry = run_sequence(BlindSpotDrift(enabled=False), pts, VALID, T)
     drift = run_sequence(BlindSpotDrift(sigma=0.04, d_max=0.05, seed=3), pts, VALID, T)
     for s in range(steps):
@@ -165,13 +168,9 @@ def test_drift_clip_is_elementwise_and_active():
 
 
 def test_partial_reset_leaves_other_envs_untouched():
-    rng = np.random.default_rng(2)
-    steps, B = VALID.shape
-    T = random_poses(rng, steps, B)
-    pts = rng.normal(size=(steps, B, 7, 3))
-    pts[~VALID] = 0.0
+    steps, B, T, pts = measured_sequence(2)
     mask = np.array([False, False, True, True])
-    reset_pts = rng.normal(size=(B, 7, 3))
+    reset_pts = np.random.default_rng(20).normal(size=(B, 7, 3))
     reset_valid = np.array([True, True, True, False])
     reset_pts[~reset_valid] = 0.0
     ref = run_sequence(BlindSpotDrift(seed=5, seen_key="seen"), pts, VALID, T)
@@ -234,11 +233,7 @@ def test_in_transformed_env_carry_matches_numpy():
 
 @requires_cuda
 def test_cuda_matches_cpu_without_host_sync():
-    rng = np.random.default_rng(7)
-    steps, B = VALID.shape
-    T = random_poses(rng, steps, B)
-    pts = rng.normal(size=(steps, B, 7, 3))
-    pts[~VALID] = 0.0
+    steps, B, T, pts = measured_sequence(7)
     ref = run_sequence(BlindSpotDrift(enabled=False), pts, VALID, T)
     for enabled in (False, True):
         t = BlindSpotDrift(enabled=enabled, blind_key="blind", seen_key="seen")

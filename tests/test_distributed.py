@@ -1,6 +1,5 @@
 """Data-parallel PPO with real torch.distributed (gloo, 2 CPU processes)."""
 
-import os
 import sys
 from pathlib import Path
 

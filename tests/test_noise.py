@@ -108,13 +108,18 @@ def test_refresh_every_one_to_two_steps():
     assert abs((gaps == 1).float().mean().item() - 0.5) < 0.03  # intervals drawn uniformly from {1, 2}
 
 
-def test_scale_noise_statistics():
-    E = 8000
-    g = torch.Generator().manual_seed(7)
-    pts = sigma_like(E, g)
-    (out, _), = run(SigmaPointNoise(**{**QUIET, "scale_std": 0.1}, seed=8), [pts])
+def noisy_about_centre(E, seed, **noise):
+    """One noisy frame of E symmetric Sigma Point sets: ``(pts, out, centre)``; the noise must
+    keep each set's centre."""
+    pts = sigma_like(E, torch.Generator().manual_seed(seed))
+    (out, _), = run(SigmaPointNoise(**{**QUIET, **noise}, seed=seed + 1), [pts])
     c = pts.mean(1, keepdim=True)
     torch.testing.assert_close(out.mean(1, keepdim=True), c, atol=1e-5, rtol=0)
+    return pts, out, c
+
+
+def test_scale_noise_statistics():
+    pts, out, c = noisy_about_centre(8000, 7, scale_std=0.1)
     ratio = (out - c).norm(dim=-1)[:, 1:] / (pts - c).norm(dim=-1)[:, 1:]
     per_env = ratio[:, 0]
     torch.testing.assert_close(ratio, per_env[:, None].expand_as(ratio), atol=1e-4, rtol=1e-4)  # one scalar per env
@@ -137,11 +142,7 @@ def kabsch_rotvec(a, b):
 
 def test_rotation_noise_statistics():
     E = 3000
-    g = torch.Generator().manual_seed(9)
-    pts = sigma_like(E, g)
-    (out, _), = run(SigmaPointNoise(**{**QUIET, "rot_std": 0.1}, seed=10), [pts])
-    c = pts.mean(1, keepdim=True)
-    torch.testing.assert_close(out.mean(1, keepdim=True), c, atol=1e-5, rtol=0)
+    pts, out, c = noisy_about_centre(E, 9, rot_std=0.1)
     a = (pts - c).double().numpy()
     b = (out - c).double().numpy()
     np.testing.assert_allclose(np.linalg.norm(b, axis=-1), np.linalg.norm(a, axis=-1), atol=1e-5)  # rigid

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import tarfile
 import tempfile
 import time
@@ -84,7 +85,8 @@ def main():
     keep = (".cubin", ".ptx", ".meta")
     with tarfile.open(out, "w:xz") as tar:
         for path in sorted(version_dir.rglob("*")):
-            if path.is_file() and path.suffix in keep and "_p" not in path.parent.name.rsplit("_", 1)[-1]:
+            # skip Warp's per-process build folders (<module>_p<pid>_t<thread>) left by a failure
+            if path.is_file() and path.suffix in keep and not re.search(r"_p\d+_t\d+$", path.parent.name):
                 tar.add(path, arcname=str(path.relative_to(version_dir.parent)))
     print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB); unpack into WARP_CACHE_PATH")
 
