@@ -10,6 +10,8 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 * ``siglona_env``    LocoManipEnv step with the low-level controller
 * ``siglona_tf``     the same plus the perception transforms
 * ``siglona_collect``/``siglona_ppo``  collection with the SigLoMa policy / a full PPO iteration
+* ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true``
+  (``--iterations`` should then be >= 3: the first ones compile and record the CUDA graphs)
 """
 
 from __future__ import annotations
@@ -92,21 +94,25 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     algo.save_every = 10**9
     import tempfile
 
-    with tempfile.TemporaryDirectory() as tmp:
-        ppo = PPO(env, parts, algo, run_dir=tmp, progress=False)
-        logs = {}
-        ppo.train(on_iteration=lambda p, l: logs.update(l))
-        if f"{task}_collect" in rows:
+    variants = [("", False)] if rows & {f"{task}_collect", f"{task}_ppo"} else []
+    variants += [("_compile", True)] if f"{task}_ppo_compile" in rows else []
+    for suffix, compiled in variants:
+        algo.compile = compiled
+        with tempfile.TemporaryDirectory() as tmp:
+            ppo = PPO(env, parts, algo, run_dir=tmp, progress=False)
+            logs = {}
+            ppo.train(on_iteration=lambda p, l: logs.update(l))  # the last iteration's rates
+        if not compiled and f"{task}_collect" in rows:
             out[f"{task}_collect"] = logs.get("fps_collect", float("nan"))
-        if f"{task}_ppo" in rows:
-            out[f"{task}_ppo"] = logs.get("fps", float("nan"))
+        if f"{task}_ppo{suffix}" in rows:
+            out[f"{task}_ppo{suffix}"] = logs.get("fps", float("nan"))
     if torch.device(device).type == "cuda":
         out[f"{task}_gpu_mem_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return out
 
 
-ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_ppo", "siglona_env", "siglona_tf",
-            "siglona_collect", "siglona_ppo")
+ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_ppo", "loco_ppo_compile", "siglona_env",
+            "siglona_tf", "siglona_collect", "siglona_ppo", "siglona_ppo_compile")
 
 
 def main(argv=None):
@@ -131,20 +137,23 @@ def main(argv=None):
         if "physics" in rows:
             r["physics"] = bench_physics(n, args.device, steps)
         for task in ("loco", "siglona"):
-            if rows & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_tf"}:
+            if rows & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf"}:
                 try:
                     r.update(bench_task(task, n, args.device, steps, args.iterations, rows, args.controller))
                 except Exception as err:  # keep the table going; say what failed
                     r[f"{task}_error"] = f"{type(err).__name__}: {err}"
         results[n] = r
         print(json.dumps({"nworld": n, **r}), flush=True)
+        if args.json:  # after every size, so that a run cut short keeps what it measured
+            with open(args.json, "w") as f:
+                json.dump({"device": name, "results": results}, f, indent=2)
     print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run)")
-    head = f"{'row':<18}" + "".join(f"{n:>22}" for n in nworlds)
+    head = f"{'row':<21}" + "".join(f"{n:>22}" for n in nworlds)
     print(head)
     for row in ALL_ROWS:
         if row not in rows:
             continue
-        line = f"{row:<18}"
+        line = f"{row:<21}"
         for n in nworlds:
             v = results[n].get(row)
             p = results[n].get("physics")
@@ -154,9 +163,6 @@ def main(argv=None):
         for k, v in results[n].items():
             if k.endswith("error") or k.endswith("mem_gb"):
                 print(f"nworld={n} {k}: {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"device": name, "results": results}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,6 +124,12 @@ class PPO:
             loss_critic_type=cfg.loss_critic_type, normalize_advantage=cfg.normalize_advantage,
             clip_value=cfg.clip_value,
         )
+        # torchrl keeps clip_value as a tensor buffer and branches on it (`if self.clip_value:`):
+        # three host syncs per minibatch eagerly, three graph breaks compiled. As a Python float
+        # it gives the same loss.
+        if isinstance(getattr(self.loss, "clip_value", None), torch.Tensor):
+            del self.loss._buffers["clip_value"]
+            self.loss.clip_value = float(cfg.clip_value)
         self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False,
                        deactivate_vmap=self.recurrent)
         self.rollout_policy = getattr(parts, "rollout_policy", None) or self.actor
@@ -131,11 +138,15 @@ class PPO:
         # one fused kernel for the whole parameter update on CUDA
         self.optim = torch.optim.Adam(params, lr=self.lr, fused=torch.device(self.device).type == "cuda")
         self._loss_fn = self.loss
+        self._mark_step = False
         if cfg.compile:
             if self.recurrent:
                 raise ValueError("algo.compile does not support recurrent (gru) policies")
             mode = cfg.compile_mode or ("reduce-overhead" if torch.device(self.device).type == "cuda" else "default")
             self._loss_fn = torch.compile(self.loss, mode=mode)
+            # CUDA-graph trees: each minibatch's forward + backward is one step of the tree
+            self._mark_step = mode == "reduce-overhead" and torch.device(self.device).type == "cuda"
+        self._compiled_ok = False  # set once the first compiled minibatch ran
         # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
         if self.recurrent:
             size, self.minibatch = self.num_envs, max(1, self.num_envs // cfg.num_minibatches)
@@ -218,6 +229,37 @@ class PPO:
 
         return set_recurrent_mode(True) if self.recurrent else contextlib.nullcontext()
 
+    def _backward(self, fn, mb: TensorDictBase) -> TensorDictBase:
+        with self._recurrent_mode():
+            out = fn(mb)
+        total = out["loss_objective"] + out["loss_critic"]
+        if "loss_entropy" in out.keys():
+            total = total + out["loss_entropy"]
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        return out
+
+    def _loss_backward(self, mb: TensorDictBase) -> TensorDictBase:
+        """Loss and gradients of one minibatch, the loss compiled when ``algo.compile`` is on.
+        If the compiled loss fails on its first minibatch (an op or backend this machine's
+        compiler cannot handle), training goes on with the eager loss after one warning that
+        names the error."""
+        if self._loss_fn is self.loss:
+            return self._backward(self.loss, mb)
+        if self._mark_step:
+            torch.compiler.cudagraph_mark_step_begin()
+        if self._compiled_ok:
+            return self._backward(self._loss_fn, mb)
+        try:
+            out = self._backward(self._loss_fn, mb)
+        except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
+            warnings.warn(f"algo.compile: the compiled PPO loss failed on its first minibatch "
+                          f"({type(err).__name__}: {str(err)[:300]}); continuing with the eager loss")
+            self._loss_fn = self.loss
+            return self._backward(self.loss, mb)
+        self._compiled_ok = True
+        return out
+
     def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active here (train mode) and
         off during collection; the observation statistics are updated after the epochs, so the
@@ -235,13 +277,7 @@ class PPO:
         for _ in range(cfg.epochs):
             for _ in range(len(self.buffer) // self.minibatch):
                 mb = self.buffer.sample()
-                with self._recurrent_mode():
-                    out = self._loss_fn(mb)
-                total = out["loss_objective"] + out["loss_critic"]
-                if "loss_entropy" in out.keys():
-                    total = total + out["loss_entropy"]
-                self.optim.zero_grad(set_to_none=True)
-                total.backward()
+                out = self._loss_backward(mb)
                 if self.world_size > 1:
                     self._allreduce_grads()
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)

@@ -291,3 +291,63 @@ def test_compiled_loss_gives_the_eager_update():
     moved = any(not torch.equal(a, b) for a, b in zip(parts_a.actor.state_dict().values(),
                                                       build_policy(policy, env.action_spec, **spec).actor.state_dict().values()))
     assert moved
+
+
+def test_compile_failure_falls_back_to_the_eager_loss():
+    # A compiler that fails on the first minibatch: one warning naming the error, then the same
+    # update as an eager PPO (the fallback must not skip or double a minibatch).
+    torch.manual_seed(0)
+    env = PointMass(n=32)
+    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [32], "critic_hidden": [32],
+              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    spec = dict(observation_spec=env.observation_spec)
+    parts_a = build_policy(policy, env.action_spec, **spec)
+    parts_b = build_policy(policy, env.action_spec, **spec)
+    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
+    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
+    with torch.no_grad():
+        batch = env.rollout(8, parts_a.actor, break_when_any_done=False, auto_reset=True)
+    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
+    eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_eager", progress=False)
+    comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_comp", progress=False)
+
+    def broken(mb):
+        raise RuntimeError("no backend here")
+
+    comp._loss_fn = broken
+    torch.manual_seed(1)
+    logs_a = eager._update(batch.clone())
+    torch.manual_seed(1)
+    with pytest.warns(UserWarning, match="algo.compile.*RuntimeError: no backend here"):
+        logs_b = comp._update(batch.clone())
+    assert comp._loss_fn is comp.loss
+    for k in ("loss_objective", "loss_critic"):
+        torch.testing.assert_close(logs_b[k], logs_a[k])
+    for (name, a), b in zip(parts_a.actor.state_dict().items(), parts_b.actor.state_dict().values()):
+        torch.testing.assert_close(b, a, msg=name)
+
+
+def test_value_clip_as_float_gives_torchrls_loss():
+    # PPO turns ClipPPOLoss's clip_value buffer into a float (no host sync or graph break per
+    # branch); the loss must equal torchrl's own, buffer-holding ClipPPOLoss on the same data.
+    from torchrl.objectives import ClipPPOLoss
+
+    torch.manual_seed(0)
+    env = PointMass(n=16)
+    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [16], "critic_hidden": [16],
+              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
+    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, clip_value=0.05, entropy_coeff=0.0),
+              run_dir="/tmp/siglona_test_clip", progress=False)
+    assert isinstance(ppo.loss.clip_value, float) and ppo.loss.clip_value == 0.05
+    ref = ClipPPOLoss(parts.actor, parts.critic, clip_epsilon=0.2, entropy_bonus=False, critic_coeff=1.0,
+                      loss_critic_type="l2", normalize_advantage=True, clip_value=0.05)
+    assert isinstance(ref.clip_value, torch.Tensor)
+    with torch.no_grad():
+        batch = env.rollout(4, parts.actor, break_when_any_done=False, auto_reset=True).reshape(-1)
+        ppo.gae(batch)
+        batch["state_value"] = batch["state_value"] + 0.3 * torch.randn_like(batch["state_value"])  # some clipped
+        ours, theirs = ppo.loss(batch.clone()), ref(batch.clone())
+    assert 0.0 < float(theirs["value_clip_fraction"]) < 1.0
+    for k in ("loss_objective", "loss_critic", "value_clip_fraction"):
+        torch.testing.assert_close(ours[k], theirs[k])

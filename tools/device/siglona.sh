@@ -1,5 +1,5 @@
 # SigLoMa training to a deadline (LIMIT s for the whole call), then the throughput table
-# (BENCH_JSON=1: also as JSON). CONTROLLER: the low-level controller (default: the shipped one);
+# (BENCH_S=0: none; BENCH_JSON=1: also as JSON). CONTROLLER: the low-level controller (default: the shipped one);
 # RESUME: a checkpoint to continue (e.g. /tmp/sig/checkpoint.pt on the same warm machine).
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-570}
@@ -11,7 +11,8 @@ python train.py +experiment=siglona task.controller=$CONTROLLER ${RESUME:+resume
 echo "== siglona exit $? at $(el)s" >> $L
 tail -30 $OUT/sig_train.txt >> $L
 mkdir -p $OUT/sig && cp /tmp/sig/checkpoint.pt /tmp/sig/metrics.jsonl $OUT/sig/ 2>>$L
-timeout $(( LIMIT - $(el) - 5 )) python -m siglona.bench --nworld 4096 --rows physics loco_env siglona_env siglona_tf \
-  --steps 50 --controller $CONTROLLER ${BENCH_JSON:+--json $OUT/bench.json} 2>&1 | filt | tail -12 >> $L
+[ "$BENCH_S" -gt 0 ] && timeout $(( LIMIT - $(el) - 5 )) python -m siglona.bench --nworld 4096 \
+  --rows physics loco_env siglona_env siglona_tf --steps 50 --controller $CONTROLLER \
+  ${BENCH_JSON:+--json $OUT/bench.json} 2>&1 | filt | tail -12 >> $L
 echo "== all done at $(el)s" >> $L
 tail -c 11000 $L
