@@ -1,4 +1,5 @@
-# `python evaluate.py eval.checkpoints=[outputs/.../checkpoint.pt,...]`: paper table 1.
+# `python evaluate.py eval.checkpoints=[outputs/.../checkpoint.pt,...]`: paper table 1 (no
+# argument: the shipped SigLoMa checkpoint).
 # Perception at evaluation: perception=sim50 (training pipeline, default), kf5hz or raw5hz.
 defaults:
   - config
@@ -6,7 +7,7 @@ defaults:
 
 run_name: eval
 eval:
-  checkpoints: []
+  checkpoints: [default]   # default: the shipped siglona/assets/siglona_policy.pt; else paths
   objects: [cuboid, apple, sugar, sphere, conditioner, shampoo, basket, box]
   runs: 3
   trials: 100

@@ -25,6 +25,27 @@ PAPER_TABLE1 = {
 }
 
 
+SHIPPED_POLICY = "siglona_policy.pt"
+
+
+def shipped_policy_path() -> Path:
+    """The SigLoMa checkpoint shipped in the package (``siglona/assets/siglona_policy.pt``), what
+    ``eval.checkpoints=[default]`` evaluates."""
+    from importlib import resources
+
+    return Path(str(resources.files("siglona").joinpath("assets", SHIPPED_POLICY)))
+
+
+def resolve_checkpoint(name) -> Path:
+    """``default`` -> the shipped checkpoint; anything else is a path. One error naming the file
+    and the option if it is missing."""
+    path = shipped_policy_path() if str(name) == "default" else Path(str(name))
+    if not path.is_file():
+        what = "the shipped SigLoMa checkpoint" if str(name) == "default" else "checkpoint"
+        raise FileNotFoundError(f"eval.checkpoints: {what} {path} does not exist")
+    return path
+
+
 @dataclass
 class EvalConfig:
     checkpoints: list = field(default_factory=list)
@@ -168,7 +189,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     except ImportError:  # pragma: no cover
         tqdm = None
     bar = tqdm(total=len(ecfg.checkpoints) * ecfg.runs, unit="run") if tqdm else None
-    for ckpt in ecfg.checkpoints:
+    for ckpt in map(resolve_checkpoint, ecfg.checkpoints):
         from .ppo import load_checkpoint
 
         meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})

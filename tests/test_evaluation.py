@@ -86,3 +86,19 @@ def test_table_printer_fixture():
     assert lines[2] == ("| siglona (seed 0) | 90.0 ± 1.5 | 91.0 ± 1.5 | 92.0 ± 1.5 | 93.0 ± 1.5 | 94.0 ± 1.5 | "
                         "95.0 ± 1.5 | 96.0 ± 1.5 | 97.0 ± 1.5 | 93.5 |")
     assert lines[3].startswith("| paper: SigLoMa | 96.3 | 97.0 |") and len(lines) == 3 + len(PAPER_TABLE1)
+
+
+def test_checkpoint_names_resolve(tmp_path, monkeypatch):
+    # eval.checkpoints=[default] is the shipped file; a missing one (shipped or given) is one
+    # error that names the file and the option.
+    import siglona.evaluation as ev
+
+    if ev.shipped_policy_path().is_file():
+        assert ev.resolve_checkpoint("default") == ev.shipped_policy_path()
+    monkeypatch.setattr(ev, "shipped_policy_path", lambda: tmp_path / "nope.pt")
+    with pytest.raises(FileNotFoundError, match=r"eval.checkpoints: the shipped SigLoMa checkpoint .*nope.pt"):
+        ev.resolve_checkpoint("default")
+    with pytest.raises(FileNotFoundError, match=r"eval.checkpoints: checkpoint .*other.pt"):
+        ev.resolve_checkpoint(tmp_path / "other.pt")
+    (tmp_path / "other.pt").write_bytes(b"x")
+    assert ev.resolve_checkpoint(str(tmp_path / "other.pt")) == tmp_path / "other.pt"
