@@ -122,6 +122,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--rows", nargs="+", default=list(ALL_ROWS), choices=ALL_ROWS)
+    ap.add_argument("--compile-at", type=int, nargs="+", default=None,
+                    help="sizes for the *_ppo_compile rows (default: every size; each compiles anew)")
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--controller", default=None, help="low-level controller file for the SigLoMa rows "
                     "(default: the shipped one; throughput does not depend on its weights)")
@@ -134,6 +136,8 @@ def main(argv=None):
     results = {}
     for n in nworlds:
         r = {}
+        rows = set(args.rows) - ({"loco_ppo_compile", "siglona_ppo_compile"}
+                                 if args.compile_at and n not in args.compile_at else set())
         if "physics" in rows:
             r["physics"] = bench_physics(n, args.device, steps)
         for task in ("loco", "siglona"):
@@ -150,6 +154,7 @@ def main(argv=None):
     print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run)")
     head = f"{'row':<21}" + "".join(f"{n:>22}" for n in nworlds)
     print(head)
+    rows = set(args.rows)
     for row in ALL_ROWS:
         if row not in rows:
             continue
