@@ -378,10 +378,9 @@ def _read_trimesh(path: Path) -> trimesh.Trimesh:
     Textures are never needed: a mesh whose texture file is missing, or whose material cannot
     be decoded (e.g. Pillow absent), still yields its triangles.
     """
-    try:
-        loaded = trimesh.load(str(path))
-    except Exception:
-        loaded = trimesh.load(str(path), skip_materials=True)
+    # Materials are not even read: a missing texture file would otherwise make trimesh log a
+    # traceback for every load.
+    loaded = trimesh.load(str(path), skip_materials=True)
     parts = []
     if isinstance(loaded, trimesh.Scene):
         for node in loaded.graph.nodes_geometry:
