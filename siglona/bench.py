@@ -9,6 +9,7 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 * ``loco_ppo``       one full PPO iteration of the locomotion task (collection + update)
 * ``siglona_env``    LocoManipEnv step with the low-level controller
 * ``siglona_tf``     the same plus the perception transforms
+* ``siglona_tf_compile``  the same with the Sigma Points through ``torch.compile``
 * ``siglona_collect``/``siglona_ppo``  collection with the SigLoMa policy / a full PPO iteration
 * ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true``
   (``--iterations`` should then be >= 3: the first ones compile and record the CUDA graphs)
@@ -81,7 +82,7 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     for t in parts.primers:
         env.append_transform(t)
     parts.actor.to(device), parts.critic.to(device)
-    if task == "siglona" and "siglona_tf" in rows:
+    if task == "siglona" and rows & {"siglona_tf", "siglona_tf_compile"}:
         state = {"td": env.reset()}
 
         def step_tf():
@@ -89,6 +90,15 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
                 state["td"] = env.rand_step(state["td"])
                 state["td"] = state["td"]["next"].exclude("reward", "done", "terminated", "truncated", "success")
         out["siglona_tf"] = _rate(step_tf, steps, nworld, device)
+        if "siglona_tf_compile" in rows:  # the same env, Sigma Points through torch.compile
+            from .transforms import SigmaPointTransform
+
+            sp = [t for t in env.transform if isinstance(t, SigmaPointTransform)]
+            for t in sp:
+                t.compiled = True
+            out["siglona_tf_compile"] = _rate(step_tf, steps, nworld, device)
+            for t in sp:
+                t.compiled = False
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     algo.max_iterations = iterations
     algo.save_every = 10**9
@@ -112,7 +122,7 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
 
 
 ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_ppo", "loco_ppo_compile", "siglona_env",
-            "siglona_tf", "siglona_collect", "siglona_ppo", "siglona_ppo_compile")
+            "siglona_tf", "siglona_tf_compile", "siglona_collect", "siglona_ppo", "siglona_ppo_compile")
 
 
 def main(argv=None):
@@ -141,7 +151,8 @@ def main(argv=None):
         if "physics" in rows:
             r["physics"] = bench_physics(n, args.device, steps)
         for task in ("loco", "siglona"):
-            if rows & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf"}:
+            if rows & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
+                        f"{task}_tf_compile"}:
                 try:
                     r.update(bench_task(task, n, args.device, steps, args.iterations, rows, args.controller))
                 except Exception as err:  # keep the table going; say what failed

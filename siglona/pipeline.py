@@ -21,6 +21,7 @@ from .config import from_dict, to_container
 class SigmaConfig:
     alpha_range: tuple[float, float] = (1.0, 1.5)
     min_visible: int = 10
+    compile: bool = False  # torch.compile the Sigma Point computation (SigmaPointTransform(compile=))
 
 
 @dataclass
@@ -77,7 +78,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
 
     K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
     ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
-                              min_visible=pcfg.sigma.min_visible, seed=seed)]
+                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=pcfg.sigma.compile)]
     nc = pcfg.noise
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,

@@ -102,9 +102,27 @@ def test_sigma_points_match_reference_up_to_pair_order():
     p, n = ellipsoid_clouds(rng, 12)
     alpha = rng.uniform(1.0, 1.5, 12).astype(np.float32)
     sigma, valid, _, _ = compute_sigma_points(torch.from_numpy(p), torch.from_numpy(n), torch.from_numpy(alpha))
+    check_against_reference(sigma, valid, p, n, alpha)
+
+
+def test_compiled_transform_matches_reference():
+    # compile=True: the same Sigma Points through torch.compile (fused kernels), checked against
+    # the float64 reference with the alpha the transform drew.
+    rng = np.random.default_rng(2)
+    p, n = ellipsoid_clouds(rng, 12)
+    td = TensorDict({"points_c": torch.from_numpy(p), "normals_c": torch.from_numpy(n)}, [12])
+    tf = SigmaPointTransform(alpha_key="alpha", compile=True)
+    assert tf.compiled
+    out = tf(td.clone())
+    check_against_reference(out["sigma_points"], out["sigma_valid"], p, n, out["alpha"].numpy())
+    eager = SigmaPointTransform(alpha_key="alpha")(td.clone())
+    torch.testing.assert_close(out["sigma_points"], eager["sigma_points"], rtol=1e-4, atol=1e-5)
+
+
+def check_against_reference(sigma, valid, p, n, alpha):
     sigma = sigma.double().numpy()
     assert valid.all()
-    for b in range(12):
+    for b in range(len(p)):
         ref, ok, lam, E = np_sigma(p[b], n[b], alpha[b])
         assert ok
         assert np.all(np.diff(lam) < 0) and lam[2] > 1e-7  # distinct eigenvalues: order is defined

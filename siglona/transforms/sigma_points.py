@@ -137,6 +137,9 @@ class SigmaPointTransform(PerceptionTransform):
         near: minimum depth of a visible point (default 1e-3 m).
         seed: seed of the transform's generator.
         reset_key: the reset entry to read; defaults to the parent's single reset key.
+        compile: run :func:`compute_sigma_points` through ``torch.compile`` (static shapes, the
+            default inductor mode): its ~250 small ops become a few fused kernels. The first
+            call compiles (seconds); a new batch or cloud size compiles again.
 
     Examples:
         >>> import torch
@@ -166,11 +169,13 @@ class SigmaPointTransform(PerceptionTransform):
         near: float = 1e-3,
         seed: int = 0,
         reset_key: NestedKey | None = None,
+        compile: bool = False,
     ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(in_keys) != 2 or len(out_keys) != 2:
             raise ValueError("SigmaPointTransform takes in_keys=(points, normals) and out_keys=(sigma, valid)")
         super().__init__(in_keys, out_keys, seed=seed, reset_key=reset_key)
+        self.compiled = compile
         self.uvd_key = uvd_key
         self.alpha_key = alpha_key
         self.intrinsics = as_intrinsics(intrinsics)
@@ -178,6 +183,15 @@ class SigmaPointTransform(PerceptionTransform):
         self.min_visible = int(min_visible)
         self.near = float(near)
         self.alpha: torch.Tensor | None = None
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the Sigma Points go through ``torch.compile`` (settable)."""
+        return self._sigma_fn is not compute_sigma_points
+
+    @compiled.setter
+    def compiled(self, on: bool):
+        self._sigma_fn = torch.compile(compute_sigma_points, dynamic=False) if on else compute_sigma_points
 
     # ------------------------------------------------------------------ state
     def _sample_alpha(self, batch_shape, device, dtype):
@@ -196,7 +210,7 @@ class SigmaPointTransform(PerceptionTransform):
         points = self._get_input(td, self.in_keys[0])
         normals = self._get_input(td, self.in_keys[1])
         self._ensure_state(points)
-        sigma, valid, _, _ = compute_sigma_points(
+        sigma, valid, _, _ = self._sigma_fn(
             points, normals, self.alpha, self.intrinsics, self.min_visible, self.near
         )
         td.set(self.out_keys[0], sigma)
