@@ -69,6 +69,9 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     if task == "siglona" and controller:
         over += [f"task.controller={controller}"]
     cfg = _compose(over)
+    if torch.device(device).type == "cuda":  # the peak below is this task's, not the process's
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
     env = make_env(cfg, device)
     out = {}
     base = getattr(env, "base_env", env)
@@ -117,6 +120,7 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
         if f"{task}_ppo{suffix}" in rows:
             out[f"{task}_ppo{suffix}"] = logs.get("fps", float("nan"))
     if torch.device(device).type == "cuda":
+        # torch's allocations only (Warp keeps the physics state in its own memory pool)
         out[f"{task}_gpu_mem_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return out
 
