@@ -70,6 +70,9 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
         over += [f"task.controller={controller}"]
     cfg = _compose(over)
     if torch.device(device).type == "cuda":  # the peak below is this task's, not the process's
+        import gc
+
+        gc.collect()  # the previous task's env and buffers
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
     env = make_env(cfg, device)
