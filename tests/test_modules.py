@@ -620,3 +620,22 @@ def test_bounded_tanh_normal_equals_torchrl_tanh_normal():
     # the deterministic action is the affine image of tanh(loc) (float64 reference)
     expect = (HIGH.double() + LOW.double()) / 2 + (HIGH.double() - LOW.double()) / 2 * torch.tanh(loc.double())
     torch.testing.assert_close(ours.deterministic_sample.double(), expect, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("T,dilation", [(10, 1), (10, 2), (10, 4), (3, 4), (1, 1)])
+def test_causal_conv_matches_direct_sum(T, dilation):
+    # The causal dilated convolution against its definition, in float64:
+    # y[o, t] = b[o] + sum_{c, j} W[o, c, j] x[c, t - (k - 1 - j) d]   (x = 0 before t = 0)
+    from siglona.modules.tcn import _CausalConv1d
+
+    torch.manual_seed(0)
+    conv = _CausalConv1d(3, 4, kernel_size=5, dilation=dilation).double()
+    x = torch.randn(2, 3, T, dtype=torch.float64)
+    W, b, xn = conv.weight.detach().numpy(), conv.bias.detach().numpy(), x.numpy()
+    ref = np.broadcast_to(b[None, :, None], (2, 4, T)).copy()
+    for t in range(T):
+        for j in range(5):
+            s = t - (4 - j) * dilation
+            if s >= 0:
+                ref[:, :, t] += xn[:, :, s] @ W[:, :, j].T
+    np.testing.assert_allclose(conv(x).detach().numpy(), ref, rtol=1e-12, atol=1e-12)
