@@ -41,8 +41,11 @@ def resolve_checkpoint(name) -> Path:
     and the option if it is missing."""
     path = shipped_policy_path() if str(name) == "default" else Path(str(name))
     if not path.is_file():
-        what = "the shipped SigLoMa checkpoint" if str(name) == "default" else "checkpoint"
-        raise FileNotFoundError(f"eval.checkpoints: {what} {path} does not exist")
+        if str(name) == "default":
+            raise FileNotFoundError(
+                f"eval.checkpoints: the shipped SigLoMa checkpoint {path} does not exist (this copy "
+                "ships none): pass eval.checkpoints=[outputs/<run>/checkpoint.pt,...]")
+        raise FileNotFoundError(f"eval.checkpoints: checkpoint {path} does not exist")
     return path
 
 
@@ -179,6 +182,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     ecfg = from_dict(EvalConfig, cfg.eval, "eval")
     if not ecfg.checkpoints:
         raise ValueError("eval.checkpoints is empty: pass eval.checkpoints=[path/to/checkpoint.pt,...]")
+    checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
     device = _resolve_device(str(cfg.device))
     objects = list(ecfg.objects)
     n_obj = len(objects)
@@ -189,7 +193,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     except ImportError:  # pragma: no cover
         tqdm = None
     bar = tqdm(total=len(ecfg.checkpoints) * ecfg.runs, unit="run") if tqdm else None
-    for ckpt in map(resolve_checkpoint, ecfg.checkpoints):
+    for ckpt in checkpoints:
         from .ppo import load_checkpoint
 
         meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
