@@ -261,17 +261,19 @@ def test_commit_override(monkeypatch):
     assert git_commit() == "abc1234"
 
 
-def test_compiled_loss_gives_the_eager_update():
-    # algo.compile: the same PPO update as eager (same batch, same minibatch order), to float32
-    # round-off. Without the entropy bonus: compiled, torchrl estimates the entropy by sampling
-    # (drawing from the global RNG, which would change the minibatch order).
+FLAT_POLICY = {"encoder": "flat", "distribution": "normal", "actor_hidden": [32], "critic_hidden": [32],
+               "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+
+
+def _eager_and_compiled_ppo():
+    """Two PPOs with identical weights on one point-mass batch: eager, and algo.compile=true.
+    No entropy bonus: compiled, torchrl estimates the entropy by sampling (drawing from the
+    global RNG, which would change the minibatch order)."""
     torch.manual_seed(0)
     env = PointMass(n=32)
-    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [32], "critic_hidden": [32],
-              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     spec = dict(observation_spec=env.observation_spec)
-    parts_a = build_policy(policy, env.action_spec, **spec)
-    parts_b = build_policy(policy, env.action_spec, **spec)
+    parts_a = build_policy(FLAT_POLICY, env.action_spec, **spec)
+    parts_b = build_policy(FLAT_POLICY, env.action_spec, **spec)
     parts_b.actor.load_state_dict(parts_a.actor.state_dict())
     parts_b.critic.load_state_dict(parts_a.critic.state_dict())
     with torch.no_grad():
@@ -279,52 +281,42 @@ def test_compiled_loss_gives_the_eager_update():
     base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, normalize_advantage=True, entropy_coeff=0.0)
     eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_eager", progress=False)
     comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_comp", progress=False)
-    assert comp._loss_fn is not comp.loss
+    return eager, comp, batch
+
+
+def _same_update(eager, comp, batch, **tol):
     torch.manual_seed(1)
     logs_a = eager._update(batch.clone())
     torch.manual_seed(1)
     logs_b = comp._update(batch.clone())
     for k in ("loss_objective", "loss_critic"):
-        torch.testing.assert_close(logs_b[k], logs_a[k], rtol=1e-4, atol=1e-5)
-    for (name, a), b in zip(parts_a.actor.state_dict().items(), parts_b.actor.state_dict().values()):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=name)
-    moved = any(not torch.equal(a, b) for a, b in zip(parts_a.actor.state_dict().values(),
-                                                      build_policy(policy, env.action_spec, **spec).actor.state_dict().values()))
-    assert moved
+        torch.testing.assert_close(logs_b[k], logs_a[k], **tol)
+    for (name, a), b in zip(eager.actor.state_dict().items(), comp.actor.state_dict().values()):
+        torch.testing.assert_close(b, a, msg=name, **tol)
+
+
+def test_compiled_loss_gives_the_eager_update():
+    # algo.compile: the same PPO update as eager (same batch, same minibatch order), to float32
+    # round-off, and the update moved the weights.
+    eager, comp, batch = _eager_and_compiled_ppo()
+    assert comp._loss_fn is not comp.loss
+    before = {k: v.clone() for k, v in eager.actor.state_dict().items()}
+    _same_update(eager, comp, batch, rtol=1e-4, atol=1e-5)
+    assert any(not torch.equal(before[k], v) for k, v in eager.actor.state_dict().items())
 
 
 def test_compile_failure_falls_back_to_the_eager_loss():
     # A compiler that fails on the first minibatch: one warning naming the error, then the same
     # update as an eager PPO (the fallback must not skip or double a minibatch).
-    torch.manual_seed(0)
-    env = PointMass(n=32)
-    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [32], "critic_hidden": [32],
-              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
-    spec = dict(observation_spec=env.observation_spec)
-    parts_a = build_policy(policy, env.action_spec, **spec)
-    parts_b = build_policy(policy, env.action_spec, **spec)
-    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
-    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
-    with torch.no_grad():
-        batch = env.rollout(8, parts_a.actor, break_when_any_done=False, auto_reset=True)
-    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
-    eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_eager", progress=False)
-    comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_comp", progress=False)
+    eager, comp, batch = _eager_and_compiled_ppo()
 
     def broken(mb):
         raise RuntimeError("no backend here")
 
     comp._loss_fn = broken
-    torch.manual_seed(1)
-    logs_a = eager._update(batch.clone())
-    torch.manual_seed(1)
     with pytest.warns(UserWarning, match="algo.compile.*RuntimeError: no backend here"):
-        logs_b = comp._update(batch.clone())
+        _same_update(eager, comp, batch)
     assert comp._loss_fn is comp.loss
-    for k in ("loss_objective", "loss_critic"):
-        torch.testing.assert_close(logs_b[k], logs_a[k])
-    for (name, a), b in zip(parts_a.actor.state_dict().items(), parts_b.actor.state_dict().values()):
-        torch.testing.assert_close(b, a, msg=name)
 
 
 def test_value_clip_as_float_gives_torchrls_loss():
@@ -334,9 +326,7 @@ def test_value_clip_as_float_gives_torchrls_loss():
 
     torch.manual_seed(0)
     env = PointMass(n=16)
-    policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [16], "critic_hidden": [16],
-              "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
-    parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
+    parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
     ppo = PPO(env, parts, PPOConfig(steps_per_env=4, clip_value=0.05, entropy_coeff=0.0),
               run_dir="/tmp/siglona_test_clip", progress=False)
     assert isinstance(ppo.loss.clip_value, float) and ppo.loss.clip_value == 0.05
