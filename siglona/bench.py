@@ -153,15 +153,15 @@ def main(argv=None):
     results = {}
     for n in nworlds:
         r = {}
-        rows = set(args.rows) - ({"loco_ppo_compile", "siglona_ppo_compile"}
-                                 if args.compile_at and n not in args.compile_at else set())
-        if "physics" in rows:
+        here = rows - ({"loco_ppo_compile", "siglona_ppo_compile"}
+                       if args.compile_at and n not in args.compile_at else set())
+        if "physics" in here:
             r["physics"] = bench_physics(n, args.device, steps)
         for task in ("loco", "siglona"):
-            if rows & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
-                        f"{task}_tf_compile"}:
+            if here & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
+                       f"{task}_tf_compile"}:
                 try:
-                    r.update(bench_task(task, n, args.device, steps, args.iterations, rows, args.controller))
+                    r.update(bench_task(task, n, args.device, steps, args.iterations, here, args.controller))
                 except Exception as err:  # keep the table going; say what failed
                     r[f"{task}_error"] = f"{type(err).__name__}: {err}"
         results[n] = r
@@ -172,7 +172,6 @@ def main(argv=None):
     print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run)")
     head = f"{'row':<21}" + "".join(f"{n:>22}" for n in nworlds)
     print(head)
-    rows = set(args.rows)
     for row in ALL_ROWS:
         if row not in rows:
             continue

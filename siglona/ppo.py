@@ -128,7 +128,7 @@ class PPO:
         # three host syncs per minibatch eagerly, three graph breaks compiled. As a Python float
         # it gives the same loss.
         if isinstance(getattr(self.loss, "clip_value", None), torch.Tensor):
-            del self.loss._buffers["clip_value"]
+            delattr(self.loss, "clip_value")  # the buffer
             self.loss.clip_value = float(cfg.clip_value)
         self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False,
                        deactivate_vmap=self.recurrent)
@@ -244,18 +244,16 @@ class PPO:
         If the compiled loss fails on its first minibatch (an op or backend this machine's
         compiler cannot handle), training goes on with the eager loss after one warning that
         names the error."""
-        if self._loss_fn is self.loss:
-            return self._backward(self.loss, mb)
         if self._mark_step:
             torch.compiler.cudagraph_mark_step_begin()
-        if self._compiled_ok:
+        if self._compiled_ok or self._loss_fn is self.loss:
             return self._backward(self._loss_fn, mb)
         try:
             out = self._backward(self._loss_fn, mb)
         except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
             warnings.warn(f"algo.compile: the compiled PPO loss failed on its first minibatch "
                           f"({type(err).__name__}: {str(err)[:300]}); continuing with the eager loss")
-            self._loss_fn = self.loss
+            self._loss_fn, self._mark_step = self.loss, False
             return self._backward(self.loss, mb)
         self._compiled_ok = True
         return out
