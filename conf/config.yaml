@@ -13,6 +13,9 @@ defaults:
 
 seed: 0
 device: cuda
+# float32 matrix products on CUDA (torch.set_float32_matmul_precision): high = TF32 (Ampere and
+# later, what cuDNN's convolutions use by default), highest = full float32. CPU runs ignore it.
+matmul_precision: high
 # name of the run directory and of the wandb run
 run_name: ${task.name}
 # a checkpoint to continue from (train.py resume=outputs/.../checkpoint.pt)

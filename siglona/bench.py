@@ -57,18 +57,19 @@ def bench_physics(nworld, device, steps):
     return _rate(sim.step, steps, nworld, device)
 
 
-def bench_task(task: str, nworld, device, steps, iterations, rows: set, controller=None):
+def bench_task(task: str, nworld, device, steps, iterations, rows: set, controller=None, overrides=()):
     from .config import to_container
     from .modules import build_policy
     from .ppo import PPO, PPOConfig
     from .config import from_dict
-    from .runner import make_env
+    from .runner import apply_matmul_precision, make_env
 
     over = [f"device={device}", f"env.num_envs={nworld}", "logger.backends=[csv]"]
     over += ["task=locomotion"] if task == "loco" else []
     if task == "siglona" and controller:
         over += [f"task.controller={controller}"]
-    cfg = _compose(over)
+    cfg = _compose(over + list(overrides))
+    apply_matmul_precision(cfg, device)
     if torch.device(device).type == "cuda":  # the peak below is this task's, not the process's
         import gc
 
@@ -144,6 +145,8 @@ def main(argv=None):
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--controller", default=None, help="low-level controller file for the SigLoMa rows "
                     "(default: the shipped one; throughput does not depend on its weights)")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="config overrides for every task, e.g. policy.tcn.impl=conv matmul_precision=highest")
     args = ap.parse_args(argv)
     cuda = torch.device(args.device).type == "cuda"
     nworlds = args.nworld or ([1024, 4096, 8192, 16384] if cuda else [16, 64])
@@ -161,15 +164,17 @@ def main(argv=None):
             if here & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
                        f"{task}_tf_compile"}:
                 try:
-                    r.update(bench_task(task, n, args.device, steps, args.iterations, here, args.controller))
+                    r.update(bench_task(task, n, args.device, steps, args.iterations, here, args.controller,
+                                        args.set))
                 except Exception as err:  # keep the table going; say what failed
                     r[f"{task}_error"] = f"{type(err).__name__}: {err}"
         results[n] = r
         print(json.dumps({"nworld": n, **r}), flush=True)
         if args.json:  # after every size, so that a run cut short keeps what it measured
             with open(args.json, "w") as f:
-                json.dump({"device": name, "results": results}, f, indent=2)
-    print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run)")
+                json.dump({"device": name, "overrides": args.set, "results": results}, f, indent=2)
+    extra = f"; {' '.join(args.set)}" if args.set else ""
+    print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run{extra})")
     head = f"{'row':<21}" + "".join(f"{n:>22}" for n in nworlds)
     print(head)
     for row in ALL_ROWS:

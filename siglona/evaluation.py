@@ -175,7 +175,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
 
     from .config import from_dict, to_container
     from .pipeline import make_siglona_env
-    from .runner import _resolve_device
+    from .runner import _resolve_device, apply_matmul_precision
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -184,6 +184,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
         raise ValueError("eval.checkpoints is empty: pass eval.checkpoints=[path/to/checkpoint.pt,...]")
     checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
     device = _resolve_device(str(cfg.device))
+    apply_matmul_precision(cfg, device)
     objects = list(ecfg.objects)
     n_obj = len(objects)
     per_world = torch.arange(n_obj).repeat_interleave(ecfg.trials)

@@ -538,6 +538,7 @@ def test_export_matches_deterministic_actor(variant, distribution):
         ({"mlp_encoder_hidden": [64, 0]}, "mlp_encoder_hidden[1]"),
         ({"init_std": 0.0}, "init_std"),
         ({"tcn": {"dropout": 1.5}}, "tcn.dropout"),
+        ({"tcn": {"impl": "fft"}}, "tcn.impl"),
         ({"actr_hidden": [1]}, "actr_hidden"),
         ({"tcn": {"kernal": 3}}, "tcn.kernal"),
     ],
@@ -552,7 +553,8 @@ def test_cfg_omegaconf_and_defaults():
 
     c = resolve_policy_cfg(OmegaConf.create({"encoder": "mlp", "obs_keys": {"critic": [["priv", "x"]]}}))
     assert c["encoder"] == "mlp" and c["actor_hidden"] == [512, 256, 128]
-    assert c["tcn"] == {"channels": [32, 32, 32], "kernel_size": 5, "dropout": 0.1, "convs_per_block": 2}
+    assert c["tcn"] == {"channels": [32, 32, 32], "kernel_size": 5, "dropout": 0.1, "convs_per_block": 2,
+                        "impl": "auto"}
     assert c["obs_keys"]["critic"] == [("priv", "x")] and c["obs_keys"]["short"] == "sigma_short"
     assert c["distribution"] == "tanh_normal" and c["normalize_obs"] is True
 
@@ -639,3 +641,32 @@ def test_causal_conv_matches_direct_sum(T, dilation):
             if s >= 0:
                 ref[:, :, t] += xn[:, :, s] @ W[:, :, j].T
     np.testing.assert_allclose(conv(x).detach().numpy(), ref, rtol=1e-12, atol=1e-12)
+    # the matrix-product form on [N, T, C] (taps that read only padding skipped) is the same sum
+    y_ntc = conv.forward_ntc(x.transpose(1, 2)).transpose(1, 2)
+    np.testing.assert_allclose(y_ntc.detach().numpy(), ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("T", [10, 5, 1])
+def test_tcn_gemm_equals_conv_with_gradients(T):
+    # Both computations of one TCN (float64): same outputs, same parameter and input gradients.
+    torch.manual_seed(1)
+    tcn = TCN(7, [16, 12, 12], kernel_size=5, dropout=0.0, convs_per_block=2).double()
+    x = torch.randn(3, 4, T, 7, dtype=torch.float64, requires_grad=True)
+    grads = {}
+    for impl in ("conv", "gemm"):
+        tcn.impl = impl
+        tcn.zero_grad()
+        x.grad = None
+        y = tcn(x)
+        seq = tcn.forward_sequence(x)
+        (y.square().sum() + seq.sin().sum()).backward()
+        grads[impl] = (y.detach(), seq.detach(), x.grad.clone(), [p.grad.clone() for p in tcn.parameters()])
+    (y0, s0, gx0, gp0), (y1, s1, gx1, gp1) = grads["conv"], grads["gemm"]
+    torch.testing.assert_close(y1, y0, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(s1, s0, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(gx1, gx0, rtol=1e-12, atol=1e-12)
+    for a, b in zip(gp1, gp0):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert TCN(7, [8], impl="auto")._use_gemm(torch.zeros(1, 2, 7)) is False  # CPU input: conv
+    with pytest.raises(ValueError, match="impl"):
+        TCN(7, [8], impl="fft")

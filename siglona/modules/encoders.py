@@ -92,7 +92,7 @@ class SigmaEncoder(nn.Module):
         long_shape: ``(T_l, F)`` of the long window (``tcn``, ``mlp``).
         extra_dims: sizes of extra flat inputs appended at the end (privileged critic keys).
         activation: activation name.
-        tcn_channels, tcn_kernel_size, tcn_dropout, tcn_convs_per_block: the TCN (``tcn``).
+        tcn_channels, tcn_kernel_size, tcn_dropout, tcn_convs_per_block, tcn_impl: the TCN (``tcn``).
         mlp_hidden: hidden sizes of the long-window MLP (``mlp``); its last size is the output.
         short_hidden: hidden sizes of an optional short-window MLP; empty: flatten.
         recurrent_dim: size of the recurrent feature (``gru``).
@@ -111,6 +111,7 @@ class SigmaEncoder(nn.Module):
         tcn_kernel_size: int = 5,
         tcn_dropout: float = 0.1,
         tcn_convs_per_block: int = 2,
+        tcn_impl: str = "auto",
         mlp_hidden: Sequence[int] = (128, 32),
         short_hidden: Sequence[int] = (),
         recurrent_dim: int | None = None,
@@ -137,7 +138,8 @@ class SigmaEncoder(nn.Module):
             t_l, f_l = self.long_shape
             if variant == "tcn":
                 self.long_net = TCN(
-                    f_l, tcn_channels, tcn_kernel_size, tcn_dropout, activation, tcn_convs_per_block
+                    f_l, tcn_channels, tcn_kernel_size, tcn_dropout, activation, tcn_convs_per_block,
+                    impl=tcn_impl,
                 )
                 long_out = self.long_net.out_features
             else:

@@ -20,7 +20,9 @@ is an error):
 ``critic_hidden``                 critic MLP sizes, [512, 256, 128]
 ``activation``                    ``elu`` (also relu, tanh, silu, gelu, leaky_relu)
 ``tcn``                           ``{channels: [32,32,32], kernel_size: 5, dropout: 0.1,
-                                  convs_per_block: 2}``
+                                  convs_per_block: 2, impl: auto}``; ``impl``: ``auto``
+                                  (gemm on CUDA, conv elsewhere) | ``conv`` | ``gemm``, see
+                                  :class:`siglona.modules.TCN`
 ``mlp_encoder_hidden``            long-window MLP of ``mlp``, [128, 32]
 ``short_encoder_hidden``          short-window MLP, [] = flatten (default)
 ``gru``                           ``{hidden_size: 32, num_layers: 1}``
@@ -87,6 +89,7 @@ from .encoders import (
     make_recurrent_primers,
 )
 from .normalizer import ObsNormalizer, RunningMeanVar, norm_key
+from .tcn import TCN
 
 __all__ = [
     "DEFAULT_POLICY_CFG",
@@ -110,7 +113,7 @@ DEFAULT_POLICY_CFG: dict[str, Any] = {
     "actor_hidden": [512, 256, 128],
     "critic_hidden": [512, 256, 128],
     "activation": "elu",
-    "tcn": {"channels": [32, 32, 32], "kernel_size": 5, "dropout": 0.1, "convs_per_block": 2},
+    "tcn": {"channels": [32, 32, 32], "kernel_size": 5, "dropout": 0.1, "convs_per_block": 2, "impl": "auto"},
     "mlp_encoder_hidden": [128, 32],
     "short_encoder_hidden": [],
     "gru": {"hidden_size": 32, "num_layers": 1},
@@ -220,6 +223,8 @@ def resolve_policy_cfg(cfg: Any) -> dict:
     _check_sizes(c, "mlp_encoder_hidden", allow_empty=False)
     for name in ("tcn.kernel_size", "tcn.convs_per_block", "gru.hidden_size", "gru.num_layers"):
         _check_pos_int(c, name)
+    if c["tcn"]["impl"] not in TCN.IMPLS:
+        raise ValueError(f"policy cfg: 'tcn.impl' must be one of {TCN.IMPLS}, got {c['tcn']['impl']!r}")
     d = c["tcn"]["dropout"]
     if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.0 <= d < 1.0:
         raise ValueError(f"policy cfg: 'tcn.dropout' must be in [0, 1), got {d!r}")
@@ -406,6 +411,7 @@ def _build_encoder(
         tcn_kernel_size=c["tcn"]["kernel_size"],
         tcn_dropout=float(c["tcn"]["dropout"]),
         tcn_convs_per_block=c["tcn"]["convs_per_block"],
+        tcn_impl=c["tcn"]["impl"],
         mlp_hidden=c["mlp_encoder_hidden"],
         short_hidden=c["short_encoder_hidden"],
         recurrent_dim=recurrent_dim,
