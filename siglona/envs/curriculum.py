@@ -56,7 +56,9 @@ class ActiveSamplingCurriculum:
         self.cfg = cfg
         self.device = torch.device(device)
         self.success_rate = torch.zeros((), device=self.device)
-        self.store = torch.zeros(cfg.replay_size, state_dim, device=self.device)
+        # the ring buffer plus one scratch row that takes the writes of the episodes not stored
+        self._rows = torch.zeros(cfg.replay_size + 1, state_dim, device=self.device)
+        self.store = self._rows[:-1]
         self.count = torch.zeros((), dtype=torch.long, device=self.device)  # total pushed
         self.ptr = torch.zeros((), dtype=torch.long, device=self.device)
 
@@ -78,10 +80,8 @@ class ActiveSamplingCurriculum:
         fail = failed & done
         order = torch.cumsum(fail.long(), 0) - 1
         slot = (self.ptr + order) % self.cfg.replay_size
-        slot = torch.where(fail, slot, torch.full_like(slot, self.cfg.replay_size))  # dummy row
-        padded = torch.cat([self.store, self.store[:1]], 0)
-        padded[slot] = torch.where(fail.unsqueeze(-1), init_state, padded[slot])
-        self.store.copy_(padded[:-1])
+        slot = torch.where(fail, slot, torch.full_like(slot, self.cfg.replay_size))  # scratch row
+        self._rows.index_put_((slot,), init_state.to(self._rows.dtype))
         k = fail.long().sum()
         self.ptr.copy_((self.ptr + k) % self.cfg.replay_size)
         self.count.copy_(self.count + k)
