@@ -11,8 +11,9 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 * ``siglona_tf``     the same plus the perception transforms
 * ``siglona_tf_compile``  the same with the Sigma Points through ``torch.compile``
 * ``siglona_collect``/``siglona_ppo``  collection with the SigLoMa policy / a full PPO iteration
-* ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true``
-  (``--iterations`` should then be >= 3: the first ones compile and record the CUDA graphs)
+* ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true`` and
+  ``algo.compile_policy=true`` (``--iterations`` should then be >= 3: the first ones compile and
+  record the CUDA graphs); ``*_collect_compile``: the collection of those iterations
 """
 
 from __future__ import annotations
@@ -112,15 +113,15 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     import tempfile
 
     variants = [("", False)] if rows & {f"{task}_collect", f"{task}_ppo"} else []
-    variants += [("_compile", True)] if f"{task}_ppo_compile" in rows else []
+    variants += [("_compile", True)] if rows & {f"{task}_ppo_compile", f"{task}_collect_compile"} else []
     for suffix, compiled in variants:
-        algo.compile = compiled
+        algo.compile = algo.compile_policy = compiled
         with tempfile.TemporaryDirectory() as tmp:
             ppo = PPO(env, parts, algo, run_dir=tmp, progress=False)
             logs = {}
             ppo.train(on_iteration=lambda p, l: logs.update(l))  # the last iteration's rates
-        if not compiled and f"{task}_collect" in rows:
-            out[f"{task}_collect"] = logs.get("fps_collect", float("nan"))
+        if f"{task}_collect{suffix}" in rows:
+            out[f"{task}_collect{suffix}"] = logs.get("fps_collect", float("nan"))
         if f"{task}_ppo{suffix}" in rows:
             out[f"{task}_ppo{suffix}"] = logs.get("fps", float("nan"))
     if torch.device(device).type == "cuda":
@@ -129,8 +130,9 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     return out
 
 
-ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_ppo", "loco_ppo_compile", "siglona_env",
-            "siglona_tf", "siglona_tf_compile", "siglona_collect", "siglona_ppo", "siglona_ppo_compile")
+ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_collect_compile", "loco_ppo", "loco_ppo_compile",
+            "siglona_env", "siglona_tf", "siglona_tf_compile", "siglona_collect", "siglona_collect_compile",
+            "siglona_ppo", "siglona_ppo_compile")
 
 
 def main(argv=None):
@@ -156,13 +158,13 @@ def main(argv=None):
     results = {}
     for n in nworlds:
         r = {}
-        here = rows - ({"loco_ppo_compile", "siglona_ppo_compile"}
+        here = rows - ({"loco_ppo_compile", "siglona_ppo_compile", "loco_collect_compile", "siglona_collect_compile"}
                        if args.compile_at and n not in args.compile_at else set())
         if "physics" in here:
             r["physics"] = bench_physics(n, args.device, steps)
         for task in ("loco", "siglona"):
             if here & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
-                       f"{task}_tf_compile"}:
+                       f"{task}_tf_compile", f"{task}_collect_compile"}:
                 try:
                     r.update(bench_task(task, n, args.device, steps, args.iterations, here, args.controller,
                                         args.set))

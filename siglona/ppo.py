@@ -52,6 +52,10 @@ class PPOConfig:
     # (CUDA graphs) on CUDA, "default" on CPU. Not for recurrent (gru) policies.
     compile: bool = False
     compile_mode: str | None = None
+    # the collector's policy call: torch.compile'd (torchrl's Collector(compile_policy=)) and / or
+    # captured as a CUDA graph (Collector(cudagraph_policy=), tensordict's CudaGraphModule)
+    compile_policy: bool = False
+    cudagraph_policy: bool = False
 
     def __post_init__(self):
         for name in ("steps_per_env", "num_minibatches", "epochs", "max_iterations", "save_every",
@@ -146,6 +150,8 @@ class PPO:
             self._loss_fn = torch.compile(self.loss, mode=mode)
             # CUDA-graph trees: each minibatch's forward + backward is one step of the tree
             self._mark_step = mode == "reduce-overhead" and torch.device(self.device).type == "cuda"
+        if cfg.cudagraph_policy and torch.device(self.device).type != "cuda":
+            raise ValueError(f"algo.cudagraph_policy needs a CUDA device, the env is on {self.device}")
         self._compiled_ok = False  # set once the first compiled minibatch ran
         # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
         if self.recurrent:
@@ -304,16 +310,24 @@ class PPO:
         logs["value_target_mean"] = batch["value_target"].mean()
         return logs
 
+    def make_collector(self) -> Collector:
+        """The torchrl ``Collector`` of :meth:`train`: one batch of ``steps_per_env`` steps of every
+        env per iteration, actions sampled, the policy compiled / CUDA-graphed as configured."""
+        cfg = self.cfg
+        return Collector(
+            self.env, self.rollout_policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
+            device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
+            auto_register_policy_transforms=False,  # siglona appends the policy's primers itself
+            compile_policy=cfg.compile_policy or None,
+            cudagraph_policy=cfg.cudagraph_policy,
+        )
+
     def train(self, on_iteration=None):
         """Collect and update until ``max_iterations`` or ``max_minutes``; returns the last logs.
 
         ``on_iteration(ppo, logs)`` is called after each iteration (for videos, evaluation)."""
         cfg = self.cfg
-        collector = Collector(
-            self.env, self.rollout_policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
-            device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
-            auto_register_policy_transforms=False,  # siglona appends the policy's primers itself
-        )
+        collector = self.make_collector()
         import json
         import sys
 

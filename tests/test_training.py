@@ -341,3 +341,26 @@ def test_value_clip_as_float_gives_torchrls_loss():
     assert 0.0 < float(theirs["value_clip_fraction"]) < 1.0
     for k in ("loss_objective", "loss_critic", "value_clip_fraction"):
         torch.testing.assert_close(ours[k], theirs[k])
+
+
+def test_compiled_collection_policy_stores_the_eager_log_probs():
+    # algo.compile_policy: the collector's policy call goes through torch.compile; what it stores
+    # (actions and their log-probabilities) must be what the eager actor gives for those actions.
+    torch.manual_seed(0)
+    env = PointMass(n=16)
+    parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
+    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, compile_policy=True), run_dir="/tmp/siglona_test_cpol",
+              progress=False)
+    collector = ppo.make_collector()
+    assert collector.compiled_policy
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape == (16, 4)
+    with torch.no_grad():
+        dist = parts.actor.get_dist(batch.clone())
+        expect = dist.log_prob(batch["action"])
+    logp = batch.get(parts.actor.log_prob_keys[0])
+    torch.testing.assert_close(logp.reshape(expect.shape), expect, rtol=1e-4, atol=1e-4)
+    assert batch["action"].std() > 0.1  # sampled, not the mean
+    with pytest.raises(ValueError, match="algo.cudagraph_policy"):
+        PPO(env, parts, PPOConfig(cudagraph_policy=True), run_dir="/tmp/siglona_test_cpol", progress=False)

@@ -23,3 +23,5 @@ save_every: 100
 log_every: 1
 compile: false      # torch.compile the loss (forward + backward) of each minibatch
 compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
+compile_policy: false    # torch.compile the collector's policy call (torchrl Collector(compile_policy=))
+cudagraph_policy: false  # capture it as a CUDA graph (Collector(cudagraph_policy=); CUDA only)
