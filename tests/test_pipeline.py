@@ -86,3 +86,19 @@ def test_first_episodes_staggered_and_not_counted(stagger):
         # nothing terminates early here unless it succeeded or fell: timeouts all at step 19
         truncated = td["next", "truncated"].squeeze(-1)
         assert (truncated[:, 19] | done[:, :19].any(1)).all()
+
+
+def test_reward_weights_scaled_by_the_policy_period():
+    # task.reward.dt_scale (default): each step's reward is the table-3 weighted sum x 0.02 s, the
+    # same episode with dt_scale=false gives exactly 50 x the reward; the per-term sums scale too.
+    rewards, terms = [], []
+    for scale in ("true", "false"):
+        env = _env("sim50", [f"task.reward.dt_scale={scale}"])
+        env.set_seed(3)
+        torch.manual_seed(1)
+        td = env.rollout(20, break_when_any_done=False)
+        rewards.append(td["next", "reward"])
+        terms.append(env.base_env.ep_terms.clone())
+    assert rewards[1].abs().sum() > 0
+    torch.testing.assert_close(rewards[0] * 50.0, rewards[1], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(terms[0] * 50.0, terms[1], rtol=1e-4, atol=1e-5)

@@ -40,6 +40,7 @@ reward:
   sigma: 0.04
   k: 1.0
   use_hint: true
+  dt_scale: true   # each step's reward is weight x term x 0.02 s (legged_gym's convention, as task=locomotion)
   weights:
     r_hint: 0.4
     r_opt: 20.0

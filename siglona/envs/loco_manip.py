@@ -36,6 +36,9 @@ class RewardConfig:
     k: float = 1.0
     use_hint: bool = True
     weights: dict = field(default_factory=lambda: dict(R.DEFAULT_WEIGHTS))
+    # weights x the policy period (0.02 s) per step, the legged_gym convention that the locomotion
+    # task follows too; off: table 3's weights per step as they stand
+    dt_scale: bool = True
 
     def __post_init__(self):
         unknown = set(self.weights) - set(R.REWARD_TERMS)
@@ -148,7 +151,8 @@ class LocoManipEnv(BatchedEnv):
         self.hold_steps = max(1, int(round(cfg.success_hold_s / self.dt)))
         self.bank = ObjectBank(cfg.objects, dev)
         self.asc = ActiveSamplingCurriculum(cfg.asc, INIT_STATE_DIM, dev)
-        self.reward_weights = {k: float(v) for k, v in cfg.reward.weights.items() if float(v) != 0.0}
+        scale = self.dt if cfg.reward.dt_scale else 1.0
+        self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
 
         cam = cfg.robot.camera
