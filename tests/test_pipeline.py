@@ -102,3 +102,20 @@ def test_reward_weights_scaled_by_the_policy_period():
     assert rewards[1].abs().sum() > 0
     torch.testing.assert_close(rewards[0] * 50.0, rewards[1], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(terms[0] * 50.0, terms[1], rtol=1e-4, atol=1e-5)
+
+
+def test_compiled_task_step_equals_eager():
+    # task.compile: the torch code after the physics as one compiled function gives the eager
+    # step's observations, rewards and flags (float32 round-off), through the whole pipeline.
+    outs = []
+    for comp in ("false", "true"):
+        env = _env("sim50", [f"task.compile={comp}"], stagger=True)
+        env.set_seed(5)
+        torch.manual_seed(2)
+        outs.append(env.rollout(15, break_when_any_done=False))
+    eager, compiled = outs
+    assert eager["next", "reward"].abs().sum() > 0
+    for key in ("proprio", "critic_obs", "reward", "sigma_short", "sigma_long", "T_world_cam"):
+        torch.testing.assert_close(compiled["next", key], eager["next", key], rtol=1e-4, atol=1e-5, msg=key)
+    for key in ("done", "terminated", "truncated", "success", "task_type"):
+        assert torch.equal(compiled["next", key], eager["next", key]), key

@@ -91,6 +91,9 @@ class LocoManipConfig:
     controller: str = "default"     # a controller file; "default": see controller.default_controller_path
     controller_obs_size: int | None = None  # input width of a TorchScript controller
     min_gravity_z: float = -0.5
+    # torch.compile the task's torch code after the physics of each step (state, success,
+    # rewards, curriculum, statistics, observation): fewer, fused kernels; compiles at the first step
+    compile: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -152,6 +155,8 @@ class LocoManipEnv(BatchedEnv):
         self.bank = ObjectBank(cfg.objects, dev)
         self.asc = ActiveSamplingCurriculum(cfg.asc, INIT_STATE_DIM, dev)
         scale = self.dt if cfg.reward.dt_scale else 1.0
+        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False) if cfg.compile
+                               else self._after_physics_eager)
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
 
@@ -318,14 +323,14 @@ class LocoManipEnv(BatchedEnv):
             "visible": self._visible_count(points_c, normals_c) >= MIN_VISIBLE,
         }
 
-    def _observe(self, s) -> dict:
+    def _observe(self, s, noise: torch.Tensor | None = None) -> dict:
         n = self.cfg.num_envs
         onehot = torch.nn.functional.one_hot(self.task, 3).float()
         clean = torch.cat([s["gravity_b"], s["lin_vel_b"], s["ang_vel_b"], self.last_action, onehot], -1)
         noisy = clean
         nc = self.cfg.obs_noise
         if nc.enabled:
-            noisy = clean + self.obs_noise_scale * self._randn(n, PROPRIO_SIZE)
+            noisy = clean + self.obs_noise_scale * (self._randn(n, PROPRIO_SIZE) if noise is None else noise)
         err = s["err"]
         visible = s["visible"].float().unsqueeze(-1)
         critic = torch.cat([
@@ -377,6 +382,13 @@ class LocoManipEnv(BatchedEnv):
         action = tensordict.get("action")
         clipped = torch.maximum(torch.minimum(action, self.clip), -self.clip)
         self.base.apply_commands(clipped)
+        # drawn here, in the order of the eager code: a compiled function cannot take a Generator
+        noise = self._randn(self.cfg.num_envs, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
+        out = self._after_physics(action, clipped, noise)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _after_physics_eager(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None) -> dict:
+        """Everything of a step after the physics, on tensors only (``task.compile`` compiles it)."""
         self.step_count += 1
         s = self._state()
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
@@ -398,12 +410,12 @@ class LocoManipEnv(BatchedEnv):
         self.asc.record(counted, succeeded, failed, self.init_state)
         self._record(counted, succeeded, failed)
         self.counted |= done
-        obs = self._observe(s)
-        return TensorDict({
+        obs = self._observe(s, noise)
+        return {
             **obs, "reward": terms.sum(-1, keepdim=True), "success": succeeded.unsqueeze(-1),
             "done": done.unsqueeze(-1), "terminated": terminated.unsqueeze(-1),
             "truncated": truncated.unsqueeze(-1),
-        }, batch_size=self.batch_size, device=self.device)
+        }
 
     # -- statistics and curriculum state -------------------------------------------------------
     def _zero_stats(self):
@@ -424,9 +436,10 @@ class LocoManipEnv(BatchedEnv):
         """Means over the episodes finished since the last call (one host sync)."""
         p_near, p_fail = self.asc.probabilities()
         s = {k: v.clone() for k, v in self._stats.items()}
+        for v in self._stats.values():  # in place: the compiled step holds these tensors
+            v.zero_()
         s["p_near"], s["p_fail"], s["rho"] = p_near, p_fail, self.asc.rho
         s["running_success"] = self.asc.success_rate
-        self._stats = self._zero_stats()
         s = {k: v.tolist() for k, v in s.items()}
         total = sum(s["episodes"])
         out = {"episodes": total, "episode_length_s": s["length"] / max(total, 1.0) * self.dt,
