@@ -49,8 +49,10 @@ class PPOConfig:
     print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
     # torch.compile the loss (forward and backward) of each minibatch; the optimiser step stays
     # eager so that learning-rate changes do not recompile. compile_mode None: "reduce-overhead"
-    # (CUDA graphs) on CUDA, "default" on CPU. Not for recurrent (gru) policies.
-    compile: bool = False
+    # (CUDA graphs) on CUDA, "default" on CPU. Not for recurrent (gru) policies. compile None
+    # (the default): on for CUDA with a non-recurrent policy (1.87x per SigLoMa PPO iteration on an
+    # H200), off on the CPU (no gain there, and about 85 s of compiling).
+    compile: bool | None = None
     compile_mode: str | None = None
     # the collector's policy call: torch.compile'd (torchrl's Collector(compile_policy=)) and / or
     # captured as a CUDA graph (Collector(cudagraph_policy=), tensordict's CudaGraphModule)
@@ -68,6 +70,8 @@ class PPOConfig:
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
             raise ValueError(f"algo.gamma must lie in (0, 1] and algo.lmbda in [0, 1], got "
                              f"{self.gamma}, {self.lmbda}")
+        if self.compile not in (None, True, False):
+            raise ValueError(f"algo.compile must be true, false or null (on for CUDA), got {self.compile!r}")
         if self.compile_mode not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
             raise ValueError(f"algo.compile_mode must be a torch.compile mode or null, got {self.compile_mode!r}")
         if self.loss_critic_type not in ("l1", "l2", "smooth_l1"):
@@ -143,7 +147,10 @@ class PPO:
         self.optim = torch.optim.Adam(params, lr=self.lr, fused=torch.device(self.device).type == "cuda")
         self._loss_fn = self.loss
         self._mark_step = False
-        if cfg.compile:
+        use_compile = cfg.compile
+        if use_compile is None:
+            use_compile = torch.device(self.device).type == "cuda" and not self.recurrent
+        if use_compile:
             if self.recurrent:
                 raise ValueError("algo.compile does not support recurrent (gru) policies")
             mode = cfg.compile_mode or ("reduce-overhead" if torch.device(self.device).type == "cuda" else "default")

@@ -379,3 +379,13 @@ def test_compiled_collection_policy_stores_the_eager_log_probs():
     assert batch["action"].std() > 0.1  # sampled, not the mean
     with pytest.raises(ValueError, match="algo.cudagraph_policy"):
         PPO(env, parts, PPOConfig(cudagraph_policy=True), run_dir="/tmp/siglona_test_cpol", progress=False)
+
+
+def test_compile_default_follows_the_device():
+    # algo.compile null (the default): compiled on CUDA only; on this CPU the loss stays eager.
+    env = PointMass(n=8)
+    parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
+    ppo = PPO(env, parts, PPOConfig(steps_per_env=2), run_dir="/tmp/siglona_test_cdef", progress=False)
+    assert PPOConfig().compile is None and ppo._loss_fn is ppo.loss
+    with pytest.raises(ValueError, match="algo.compile"):
+        PPOConfig(compile="yes")

@@ -21,7 +21,8 @@ max_minutes: null
 deadline: null      # Unix time at which to stop (wall-clock limit of a job)
 save_every: 100
 log_every: 1
-compile: false      # torch.compile the loss (forward + backward) of each minibatch
+compile: null       # torch.compile the loss (forward + backward) of each minibatch; null: on for CUDA
+                    # (non-recurrent policies; 1.87x per SigLoMa PPO iteration on an H200), off on CPU
 compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
 compile_policy: false    # torch.compile the collector's policy call (torchrl Collector(compile_policy=))
 cudagraph_policy: false  # capture it as a CUDA graph (Collector(cudagraph_policy=); CUDA only)
