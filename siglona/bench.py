@@ -8,7 +8,7 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 * ``loco_collect``   torchrl Collector with the controller policy
 * ``loco_ppo``       one full PPO iteration of the locomotion task (collection + update)
 * ``siglona_env``    LocoManipEnv step with the low-level controller
-* ``siglona_tf``     the same plus the perception transforms
+* ``siglona_tf``     the same plus the perception transforms (Sigma Points eager)
 * ``siglona_tf_compile``  the same with the Sigma Points through ``torch.compile``
 * ``siglona_collect``/``siglona_ppo``  collection with the SigLoMa policy / a full PPO iteration
 * ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true`` and
@@ -97,16 +97,19 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
             with torch.no_grad():
                 state["td"] = env.rand_step(state["td"])
                 state["td"] = state["td"]["next"].exclude("reward", "done", "terminated", "truncated", "success")
+        from .transforms import SigmaPointTransform
+
+        sp = [t for t in env.transform if isinstance(t, SigmaPointTransform)]
+        configured = [t.compiled for t in sp]
+        for t in sp:  # eager Sigma Points (perception.sigma.compile is on by default on CUDA)
+            t.compiled = False
         out["siglona_tf"] = _rate(step_tf, steps, nworld, device)
         if "siglona_tf_compile" in rows:  # the same env, Sigma Points through torch.compile
-            from .transforms import SigmaPointTransform
-
-            sp = [t for t in env.transform if isinstance(t, SigmaPointTransform)]
             for t in sp:
                 t.compiled = True
             out["siglona_tf_compile"] = _rate(step_tf, steps, nworld, device)
-            for t in sp:
-                t.compiled = False
+        for t, on in zip(sp, configured):  # the collection and PPO rows run the configuration
+            t.compiled = on
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     algo.max_iterations = iterations
     algo.save_every = 10**9

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import torch
+
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from .config import from_dict, to_container
@@ -21,7 +23,13 @@ from .config import from_dict, to_container
 class SigmaConfig:
     alpha_range: tuple[float, float] = (1.0, 1.5)
     min_visible: int = 10
-    compile: bool = False  # torch.compile the Sigma Point computation (SigmaPointTransform(compile=))
+    # torch.compile the Sigma Point computation (SigmaPointTransform(compile=)); None: on for CUDA
+    # (+6-15 % for env + transforms on an H100), off on the CPU
+    compile: bool | None = None
+
+    def __post_init__(self):
+        if self.compile not in (None, True, False):
+            raise ValueError(f"perception.sigma.compile must be true, false or null, got {self.compile!r}")
 
 
 @dataclass
@@ -71,14 +79,18 @@ class PerceptionConfig:
             raise ValueError(f"perception.mode must be sim50, kf5hz or raw5hz, got {self.mode!r}")
 
 
-def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0) -> list:
-    """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period."""
+def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0, device=None) -> list:
+    """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period, for
+    an env on ``device`` (which decides ``sigma.compile: null``)."""
     from .transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
                              PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
 
+    compile_sigma = pcfg.sigma.compile
+    if compile_sigma is None:
+        compile_sigma = device is not None and torch.device(device).type == "cuda"
     K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
     ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
-                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=pcfg.sigma.compile)]
+                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=compile_sigma)]
     nc = pcfg.noise
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
@@ -121,5 +133,5 @@ def make_siglona_env(cfg, device: str, controller=None):
     lcfg = from_dict(LocoManipConfig, {**task, **common}, "task")
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
-    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed))
+    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device)
     return TransformedEnv(base, Compose(*ts))

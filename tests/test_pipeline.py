@@ -119,3 +119,20 @@ def test_compiled_task_step_equals_eager():
         torch.testing.assert_close(compiled["next", key], eager["next", key], rtol=1e-4, atol=1e-5, msg=key)
     for key in ("done", "terminated", "truncated", "success", "task_type"):
         assert torch.equal(compiled["next", key], eager["next", key]), key
+
+
+def test_sigma_compile_default_follows_the_device():
+    # perception.sigma.compile null (the default): compiled Sigma Points for a CUDA env only.
+    from siglona.envs.robot import RobotConfig
+    from siglona.pipeline import PerceptionConfig, SigmaConfig, perception_transforms
+    from siglona.transforms import SigmaPointTransform
+
+    cam = RobotConfig().camera
+    for device, expect in (("cpu", False), ("cuda", True), (None, False)):
+        (sp,) = [t for t in perception_transforms(PerceptionConfig(), cam, 0.02, device=device)
+                 if isinstance(t, SigmaPointTransform)]
+        assert sp.compiled is expect, device
+    forced = PerceptionConfig(sigma=SigmaConfig(compile=True))
+    assert [t for t in perception_transforms(forced, cam, 0.02, device="cpu")][0].compiled is True
+    with pytest.raises(ValueError, match="perception.sigma.compile"):
+        SigmaConfig(compile="on")

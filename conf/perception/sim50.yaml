@@ -3,7 +3,7 @@ mode: sim50
 sigma:
   alpha_range: [1.0, 1.5]
   min_visible: 10
-  compile: false   # torch.compile the Sigma Point computation (fused kernels; compiles at start-up)
+  compile: null    # torch.compile the Sigma Point computation (fused kernels; compiles at start-up); null: on for CUDA
 noise:
   enabled: true
   scale_std: 0.1
