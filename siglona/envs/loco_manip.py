@@ -155,10 +155,10 @@ class LocoManipEnv(BatchedEnv):
         self.bank = ObjectBank(cfg.objects, dev)
         self.asc = ActiveSamplingCurriculum(cfg.asc, INIT_STATE_DIM, dev)
         scale = self.dt if cfg.reward.dt_scale else 1.0
-        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False) if cfg.compile
-                               else self._after_physics_eager)
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
+        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False) if cfg.compile
+                               else self._after_physics_eager)
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
