@@ -251,6 +251,7 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
     assert (tmp_path / "ev" / "table.md").is_file()
 
 
+@pytest.mark.needs_go2
 def test_shipped_policy_evaluates_out_of_the_box(tmp_path):
     # `python evaluate.py` with no checkpoint: the shipped GPU-trained SigLoMa policy (with the
     # shipped controller it names) loads with weights_only and runs table 1's trials on this CPU.
@@ -259,11 +260,11 @@ def test_shipped_policy_evaluates_out_of_the_box(tmp_path):
     state = torch.load(shipped_policy_path(), weights_only=True)
     assert "optimizer" not in state and state["frames"] > 1e7 and state["meta"]["note"]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        ecfg = compose("evaluate", overrides=["device=cpu", "eval.runs=1", "eval.trials=2", "eval.objects=[apple]",
+        ecfg = compose("evaluate", overrides=["device=cpu", "eval.runs=1", "eval.trials=2", "eval.objects=[sphere]",
                                               "eval.wandb_table=false", "logger.backends=[csv]"])
     rows = evaluate(ecfg, tmp_path / "ev")
     (row,) = rows.values()
-    assert set(row) == {"apple"} and row["apple"]["runs"][0] in (0.0, 50.0, 100.0)
+    assert set(row) == {"sphere"} and row["sphere"]["runs"][0] in (0.0, 50.0, 100.0)
 
 
 def test_commit_override(monkeypatch):
