@@ -136,3 +136,45 @@ def test_sigma_compile_default_follows_the_device():
     assert [t for t in perception_transforms(forced, cam, 0.02, device="cpu")][0].compiled is True
     with pytest.raises(ValueError, match="perception.sigma.compile"):
         SigmaConfig(compile="on")
+
+
+@pytest.mark.parametrize("success_end", ["truncate", "terminate"])
+def test_success_end_bootstraps_unless_terminal(success_end):
+    """Success held for 1 s ends the episode; by default like a time limit (GAE bootstraps the
+    final state's value), with ``success_end=terminate`` as a terminal state (no bootstrap)."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs.utils import step_mdp
+    from torchrl.objectives.value import GAE
+
+    from siglona.envs.rotations import quat_from_euler_zyx, quat_rotate
+
+    env = _env("sim50", [f"task.success_end={success_end}", "task.asc.enabled=false"])
+    base = env.base_env
+    td = env.reset()
+    # every robot on its optimal pose (EE on p_opt, optimal yaw and pitch), at rest
+    yaw, pitch = base.yaw_opt.clone(), base.pitch_opt.clone()
+    ee_b = quat_rotate(quat_from_euler_zyx(yaw, pitch, torch.zeros_like(yaw)), base.gripper_b)
+    base.base.xy.copy_(base.p_opt[:, :2] - ee_b[:, :2])
+    base.base.yaw.copy_(yaw)
+    base.base.pitch.copy_(pitch)
+    action = torch.zeros(4, 4)
+    action[:, 3] = pitch
+    frames = []
+    for _ in range(base.hold_steps):
+        td["action"] = action
+        td = env.step(td)
+        frames.append(td.clone())
+        td = step_mdp(td)
+    roll = torch.stack(frames, 1)  # [4, hold_steps]
+    nxt = roll["next"]
+    assert not nxt["done"][:, :-1].any() and nxt["done"][:, -1].all() and nxt["success"][:, -1].all()
+    terminal = success_end == "terminate"
+    assert (nxt["terminated"][:, -1] == terminal).all() and (nxt["truncated"][:, -1] == (not terminal)).all()
+
+    value = 2.5
+    critic = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), value), ["proprio"], ["state_value"])
+    gae = GAE(gamma=0.9, lmbda=0.8, value_network=critic)
+    out = gae(roll)
+    r = nxt["reward"][:, -1, 0].double()
+    expected = r + (0.0 if terminal else 0.9 * value)
+    torch.testing.assert_close(out["value_target"][:, -1, 0].double(), expected, rtol=1e-5, atol=1e-5)

@@ -2,6 +2,7 @@
 name: siglona
 episode_s: 6.0            # 300 policy steps
 success_hold_s: 1.0
+success_end: truncate     # success held 1 s ends the episode, bootstrapped like a time limit (terminate: value 0)
 stagger_start: true      # first episode of each world: random length, not counted (no timeout bursts)
 action_clip: [0.5, 0.5, 0.5, 0.5235987755982988]  # v_x, v_y, w_z, pitch (pi/6)
 action_bound_scale: 1.5   # the policy's bounded distribution spans 1.5 x the clip (r_limit)

@@ -80,6 +80,12 @@ class LocoManipConfig:
     device: str = "cuda"
     episode_s: float = 6.0
     success_hold_s: float = 1.0
+    # How the episode ends once success has been held for success_hold_s: "truncate" (default)
+    # bootstraps the return from the final state's value, as a time limit, so that the goal is an
+    # absorbing state that keeps earning r_opt; "terminate" gives it value zero, which makes
+    # completing the hold worth less than hovering in and out of the success bounds for the rest
+    # of the episode (a policy learns to do exactly that: r_opt is earned, the hold never completed).
+    success_end: str = "truncate"
     # The first episode of each world ends after a random number of steps (uniform in
     # [1, episode length]) and counts in neither the statistics nor the curriculum, so that the
     # worlds do not all time out in one burst every episode length (which would swing the
@@ -111,6 +117,8 @@ class LocoManipConfig:
             raise ValueError(f"num_envs must be positive, got {self.num_envs}")
         if any(c <= 0 for c in self.action_clip) or self.action_bound_scale < 1.0:
             raise ValueError("task.action_clip must be positive and task.action_bound_scale >= 1")
+        if self.success_end not in ("truncate", "terminate"):
+            raise ValueError(f"task.success_end must be truncate or terminate, got {self.success_end!r}")
         if self.base not in ("go2", "ideal"):
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
 
@@ -128,7 +136,8 @@ class LocoManipEnv(BatchedEnv):
     OpenCV axes), ``"T_world_cam"`` [N, 4, 4], ``"proprio"`` [N, 16] (projected gravity, base
     linear and angular velocity, previous action, task one-hot; noisy), ``"critic_obs"`` [N, 27]
     (noiseless proprio + privileged pose errors, 27), ``"task_type"`` [N] (0 short, 1 long,
-    2 release); ``"reward"``, ``"done"``, ``"terminated"``, ``"truncated"``, ``"success"``.
+    2 release); ``"reward"``, ``"done"``, ``"terminated"`` (a fall; also success with
+    ``success_end="terminate"``), ``"truncated"`` (time limit, and success by default), ``"success"``.
     Action ``"action"`` [N, 4] = [v_x, v_y, w_z, pitch], bounded at ``action_bound_scale`` times the
     clip of paper table 6; the env clips it and r_limit penalises the excess.
     """
@@ -394,8 +403,11 @@ class LocoManipEnv(BatchedEnv):
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
         succeeded = self.hold >= self.hold_steps
         fell = self.base.fell()
-        terminated = succeeded | fell
-        truncated = (self.step_count >= self.ep_limit) & ~terminated
+        if self.cfg.success_end == "terminate":
+            terminated = succeeded | fell
+        else:
+            terminated = fell
+        truncated = ((self.step_count >= self.ep_limit) | succeeded) & ~terminated
         s.update(action=action, action_clipped=clipped, last_action=self.last_action,
                  v_base=s["lin_vel_b"][:, 0:2],
                  out_of_fov=~s["visible"])
