@@ -1,0 +1,45 @@
+# Table 1's ablation sweep on one GPU: the experiments of EXPS (default the six of table 1) trained
+# side by side, one process each, NENV worlds and at most ITERS iterations each (the same env-step
+# budget for every row), all stopped by one deadline (LIMIT s for the whole call). Back in $OUT:
+# log.txt, metrics.jsonl (every run's log lines, tagged "experiment"), checkpoints.tar (each run's
+# checkpoint without optimiser and replay store, <experiment>.pt, as tools/ship_policy.py writes it).
+# The full checkpoints stay in /tmp/sweep/<experiment>/checkpoint.pt for the next call on the same
+# machine: CKPT=$(ls /tmp/sweep/*/checkpoint.pt | paste -sd,) MODES=sim50 bash tools/device/evaluate.sh
+# SWEEP_ARGS: overrides for every run (device=cpu to try it here); SEED: the runs' seed.
+source "$(dirname "$0")/common.sh"
+LIMIT=${LIMIT:-570}
+EXPS=${EXPS:-siglona enc_mlp enc_gru no_tcn no_asc no_hint}
+NENV=${NENV:-4096}
+ITERS=${ITERS:-100000}
+SEED=${SEED:-0}
+DEADLINE=$(( T0 + LIMIT - ${PACK_S:-40} ))
+mkdir -p /tmp/sweep
+echo "== sweep of $EXPS: $NENV worlds, at most $ITERS iterations each, deadline in $(( DEADLINE - $(date +%s) )) s" >> $L
+pids=""
+for e in $EXPS; do
+  OMP_NUM_THREADS=${THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
+    algo.max_iterations=$ITERS algo.deadline=$DEADLINE algo.log_every=10 algo.save_every=25 \
+    logger.video_every=0 hydra.run.dir=/tmp/sweep/$e hydra.output_subdir=null logger.backends=[csv] \
+    ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
+  pids="$pids $!"
+done
+for p in $pids; do wait $p; done
+echo "== training done at $(el)s" >> $L
+mkdir -p /tmp/sweep_pack
+for e in $EXPS; do
+  { echo "-- $e"; tail -3 /tmp/sweep/$e.txt; } >> $L
+  [ -f /tmp/sweep/$e/checkpoint.pt ] && python tools/ship_policy.py /tmp/sweep/$e/checkpoint.pt \
+    --out /tmp/sweep_pack/$e.pt --note "sweep: $NENV worlds, seed $SEED, commit ${SIGLONA_COMMIT:-?}" >> $L 2>&1
+done
+tar cf $OUT/checkpoints.tar -C /tmp/sweep_pack . 2>> $L
+python - "$OUT/metrics.jsonl" $EXPS <<'EOF' 2>> $L
+import json, sys
+from pathlib import Path
+with open(sys.argv[1], "w") as out:
+    for e in sys.argv[2:]:
+        p = Path("/tmp/sweep") / e / "metrics.jsonl"
+        for line in (p.read_text().splitlines() if p.is_file() else []):
+            out.write(json.dumps({"experiment": e, **json.loads(line)}) + "\n")
+EOF
+echo "== all done at $(el)s" >> $L
+tail -c 11000 $L
