@@ -379,9 +379,10 @@ class PPO:
                     if bar is not None:
                         bar.set_postfix(r=f"{logs['reward_step_mean']:.3f}", fps=f"{logs['fps']:.0f}")
                     elif self.progress and self.iteration % cfg.print_every == 0:
-                        keys = [k for k in ("env/success_rate", "env/episode_length_s",
-                                            "env/reward/tracking_lin_vel", "env/fall_rate") if k in logs]
-                        extra = " ".join(f"{k.split('/')[-1]}={logs[k]:.3f}" for k in keys)
+                        keys = {"env/success_rate": "success_rate", "env/uniform/success_rate": "uniform_success",
+                                "env/episode_length_s": "episode_length_s",
+                                "env/reward/tracking_lin_vel": "tracking_lin_vel", "env/fall_rate": "fall_rate"}
+                        extra = " ".join(f"{name}={logs[k]:.3f}" for k, name in keys.items() if k in logs)
                         print(f"[it {self.iteration} | {self.frames:.3e} frames | {logs['time_s']:.0f}s] "
                               f"r={logs['reward_step_mean']:.4f} fps={logs['fps']:.0f} "
                               f"collect_fps={logs['fps_collect']:.0f} lr={self.lr:.1e} {extra}", flush=True)

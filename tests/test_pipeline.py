@@ -178,3 +178,21 @@ def test_success_end_bootstraps_unless_terminal(success_end):
     r = nxt["reward"][:, -1, 0].double()
     expected = r + (0.0 if terminal else 0.9 * value)
     torch.testing.assert_close(out["value_target"][:, -1, 0].double(), expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("starts", ["uniform", "near"])
+def test_uniform_start_statistics(starts):
+    """The "uniform/..." statistics count only the episodes that began from a uniform start."""
+    asc = (["task.asc.enabled=false"] if starts == "uniform" else
+           ["task.asc.near_start=1.0", "task.asc.near_end=1.0", "task.asc.fail_start=0.0", "task.asc.fail_end=0.0"])
+    env = _env("sim50", ["env.num_envs=16", "task.episode_s=0.4", *asc])
+    td = env.rollout(45, break_when_any_done=False)
+    nxt = td["next"]
+    done, succ = nxt["done"].squeeze(-1), nxt["success"].squeeze(-1)
+    stats = env.base_env.pop_stats()
+    assert stats["episodes"] == pytest.approx(float(done.sum())) and stats["episodes"] > 0
+    if starts == "uniform":
+        assert stats["uniform/episodes"] == stats["episodes"]
+        assert stats["uniform/success_rate"] == pytest.approx(float((done & succ).sum() / done.sum()))
+    else:
+        assert stats["uniform/episodes"] == 0 and "uniform/success_rate" not in stats

@@ -20,7 +20,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv
-from .curriculum import INIT_NEAR, INIT_REPLAY, ActiveSamplingCurriculum, ASCConfig
+from .curriculum import INIT_NEAR, INIT_REPLAY, INIT_UNIFORM, ActiveSamplingCurriculum, ASCConfig
 from .go2 import RandomizationConfig
 from .object_bank import ObjectBank, ObjectSetConfig
 from .robot import RobotConfig, cam_rotation_base_cv
@@ -432,8 +432,10 @@ class LocoManipEnv(BatchedEnv):
     # -- statistics and curriculum state -------------------------------------------------------
     def _zero_stats(self):
         z = lambda *s: torch.zeros(*s, device=self.device)  # noqa: E731
+        # per task type; "uniform_*": the episodes that began from a uniform start (not fed near
+        # the goal, not a replayed failure), the training-time counterpart of table 1's trials
         return {"episodes": z(3), "success": z(3), "failure": z(3), "length": z(()),
-                "terms": z(len(self.term_names))}
+                "terms": z(len(self.term_names)), "uniform_episodes": z(3), "uniform_success": z(3)}
 
     def _record(self, done, succeeded, failed):
         d = done.float()
@@ -443,6 +445,9 @@ class LocoManipEnv(BatchedEnv):
         self._stats["failure"] += (onehot * failed.float().unsqueeze(-1)).sum(0)
         self._stats["length"] += (self.step_count.float() * d).sum()
         self._stats["terms"] += (self.ep_terms * d.unsqueeze(-1)).sum(0)
+        uniform = onehot * (self.init_mode == INIT_UNIFORM).float().unsqueeze(-1)
+        self._stats["uniform_episodes"] += uniform.sum(0)
+        self._stats["uniform_success"] += (uniform * succeeded.float().unsqueeze(-1)).sum(0)
 
     def pop_stats(self) -> dict[str, float]:
         """Means over the episodes finished since the last call (one host sync)."""
@@ -462,6 +467,13 @@ class LocoManipEnv(BatchedEnv):
             if s["episodes"][i] > 0:
                 out[f"success_rate/{name}"] = s["success"][i] / s["episodes"][i]
                 out[f"failure_rate/{name}"] = s["failure"][i] / s["episodes"][i]
+        n_uniform = sum(s["uniform_episodes"])
+        out["uniform/episodes"] = n_uniform
+        if n_uniform > 0:
+            out["uniform/success_rate"] = sum(s["uniform_success"]) / n_uniform
+        for i, name in enumerate(TASK_NAMES):
+            if s["uniform_episodes"][i] > 0:
+                out[f"uniform/success_rate/{name}"] = s["uniform_success"][i] / s["uniform_episodes"][i]
         for name, v in zip(self.term_names, s["terms"]):
             out[f"reward/{name}"] = v / max(total, 1.0)
         return out
