@@ -417,7 +417,7 @@ class LocoManipEnv(BatchedEnv):
         self.ep_terms += terms
         self.last_action.copy_(action)
         done = terminated | truncated
-        failed = fell | (truncated & is_failure(s["err"], self.cfg.geometry))
+        failed = fell | (truncated & ~succeeded & is_failure(s["err"], self.cfg.geometry))  # judged at timeout
         counted = done & self.counted
         self.asc.record(counted, succeeded, failed, self.init_state)
         self._record(counted, succeeded, failed)
