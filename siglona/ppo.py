@@ -45,6 +45,9 @@ class PPOConfig:
     max_minutes: float | None = None
     deadline: float | None = None  # stop at this Unix time (a job's wall-clock limit)
     save_every: int = 100
+    # also keep checkpoint_it<iteration>.pt every keep_every iterations (None: only the latest),
+    # so that runs of unequal speed can be compared at the same env-step budget
+    keep_every: int | None = None
     log_every: int = 1
     print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
     # torch.compile the loss (forward and backward) of each minibatch; the optimiser step stays
@@ -64,6 +67,8 @@ class PPOConfig:
                      "log_every"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"algo.{name} must be a positive integer, got {getattr(self, name)}")
+        if self.keep_every is not None and int(self.keep_every) <= 0:
+            raise ValueError(f"algo.keep_every must be a positive integer or null, got {self.keep_every}")
         for name in ("lr", "desired_kl", "clip_epsilon"):
             if float(getattr(self, name)) <= 0:
                 raise ValueError(f"algo.{name} must be positive, got {getattr(self, name)}")
@@ -391,6 +396,8 @@ class PPO:
                     bar.update(1)
                 if self.iteration % cfg.save_every == 0:
                     self.save()
+                if cfg.keep_every is not None and self.iteration % cfg.keep_every == 0:
+                    self.save(f"checkpoint_it{self.iteration:06d}.pt")
                 if on_iteration is not None:
                     on_iteration(self, logs)
                 out_of_time = cfg.max_minutes is not None and (now - start) / 60.0 >= cfg.max_minutes

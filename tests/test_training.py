@@ -63,7 +63,7 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
               "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
     cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
-                    max_iterations=25, save_every=1000)
+                    max_iterations=25, save_every=1000, keep_every=10)
     rewards = []
     ppo = PPO(env, parts, cfg, run_dir=tmp_path, progress=False)
     ppo.train(on_iteration=lambda p, logs: rewards.append(logs["reward_step_mean"]))
@@ -72,6 +72,9 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
     assert sum(rewards[-3:]) / 3 > 0.5 * sum(rewards[:3]) / 3
     state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert state["iteration"] == 25 and state["frames"] == 25 * 64 * 20
+    kept = sorted(p.name for p in tmp_path.glob("checkpoint_it*.pt"))
+    assert kept == ["checkpoint_it000010.pt", "checkpoint_it000020.pt"]
+    assert load_checkpoint(tmp_path / kept[0])["frames"] == 10 * 64 * 20
     # resuming continues the count
     ppo2 = PPO(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
                PPOConfig(**{**cfg.__dict__, "max_iterations": 27}), run_dir=tmp_path / "b", progress=False)

@@ -20,6 +20,7 @@ max_iterations: 10000
 max_minutes: null
 deadline: null      # Unix time at which to stop (wall-clock limit of a job)
 save_every: 100
+keep_every: null    # also keep checkpoint_it<N>.pt every N iterations (equal-budget comparisons)
 log_every: 1
 compile: null       # torch.compile the loss (forward + backward) of each minibatch; null: on for CUDA
                     # (non-recurrent policies; 1.87x per SigLoMa PPO iteration on an H200), off on CPU

@@ -3,14 +3,17 @@
 # budget for every row), all stopped by one deadline (LIMIT s for the whole call). Back in $OUT:
 # log.txt, metrics.jsonl (every run's log lines, tagged "experiment"), checkpoints.tar (each run's
 # checkpoint without optimiser and replay store, <experiment>.pt, as tools/ship_policy.py writes it).
-# The full checkpoints stay in /tmp/sweep/<experiment>/checkpoint.pt for the next call on the same
-# machine: CKPT=$(ls /tmp/sweep/*/checkpoint.pt | paste -sd,) MODES=sim50 bash tools/device/evaluate.sh
+# Equal budgets: every run keeps checkpoint_it<N>.pt each KEEP iterations; the packed checkpoints
+# are those of the largest N that every run reached (the same env steps for every row), listed
+# comma-separated in /tmp/sweep/equal.txt for the next call on the same machine:
+# CKPT=$(cat /tmp/sweep/equal.txt) MODES=sim50 bash tools/device/evaluate.sh
 # SWEEP_ARGS: overrides for every run (device=cpu to try it here); SEED: the runs' seed.
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-570}
 EXPS=${EXPS:-siglona enc_mlp enc_gru no_tcn no_asc no_hint}
 NENV=${NENV:-4096}
 ITERS=${ITERS:-100000}
+KEEP=${KEEP:-50}
 SEED=${SEED:-0}
 DEADLINE=$(( T0 + LIMIT - ${PACK_S:-40} ))
 mkdir -p /tmp/sweep
@@ -18,7 +21,7 @@ echo "== sweep of $EXPS: $NENV worlds, at most $ITERS iterations each, deadline 
 pids=""
 for e in $EXPS; do
   OMP_NUM_THREADS=${THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
-    algo.max_iterations=$ITERS algo.deadline=$DEADLINE algo.log_every=10 algo.save_every=25 \
+    algo.max_iterations=$ITERS algo.deadline=$DEADLINE algo.log_every=10 algo.save_every=25 algo.keep_every=$KEEP \
     logger.video_every=0 hydra.run.dir=/tmp/sweep/$e hydra.output_subdir=null logger.backends=[csv] \
     ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
   pids="$pids $!"
@@ -26,11 +29,20 @@ done
 for p in $pids; do wait $p; done
 echo "== training done at $(el)s" >> $L
 mkdir -p /tmp/sweep_pack
+# the largest kept iteration that every run reached
+N=$(for e in $EXPS; do ls /tmp/sweep/$e/ | sed -n 's/^checkpoint_it0*\([0-9][0-9]*\)\.pt$/\1/p' | sort -n | tail -1; done \
+    | sort -n | head -1)
+echo "== equal budget: iteration ${N:-none} (kept every $KEEP) is the last that every run reached" >> $L
+: > /tmp/sweep/equal.txt
 for e in $EXPS; do
   { echo "-- $e"; tail -3 /tmp/sweep/$e.txt; } >> $L
-  [ -f /tmp/sweep/$e/checkpoint.pt ] && python tools/ship_policy.py /tmp/sweep/$e/checkpoint.pt \
-    --out /tmp/sweep_pack/$e.pt --note "sweep: $NENV worlds, seed $SEED, commit ${SIGLONA_COMMIT:-?}" >> $L 2>&1
+  c=/tmp/sweep/$e/checkpoint_it$(printf %06d ${N:-0}).pt
+  [ -f $c ] || continue
+  python tools/ship_policy.py $c --out /tmp/sweep_pack/$e.pt \
+    --note "sweep: $e, iteration $N, $NENV worlds, seed $SEED, commit ${SIGLONA_COMMIT:-?}" >> $L 2>&1
+  echo -n "${c}," >> /tmp/sweep/equal.txt
 done
+sed -i 's/,$//' /tmp/sweep/equal.txt
 tar cf $OUT/checkpoints.tar -C /tmp/sweep_pack . 2>> $L
 python - "$OUT/metrics.jsonl" $EXPS <<'EOF' 2>> $L
 import json, sys
