@@ -1,7 +1,7 @@
 # Table 1's ablation sweep on one GPU: the experiments of EXPS (default the six of table 1) trained
 # side by side, one process each, NENV worlds and at most ITERS iterations each (the same env-step
 # budget for every row), all stopped by one deadline (LIMIT s for the whole call). Back in $OUT:
-# log.txt, metrics.jsonl (every run's log lines, tagged "experiment"), checkpoints.tar (each run's
+# log.txt, metrics.jsonl (every run's log lines, tagged "experiment"), checkpoints_{a,b}.tar (each run's
 # checkpoint without optimiser and replay store, <experiment>.pt, as tools/ship_policy.py writes it).
 # Equal budgets: every run keeps checkpoint_it<N>.pt each KEEP iterations; the packed checkpoints
 # are those of the largest N that every run reached (the same env steps for every row), listed
@@ -43,7 +43,11 @@ for e in $EXPS; do
   echo -n "${c}," >> /tmp/sweep/equal.txt
 done
 sed -i 's/,$//' /tmp/sweep/equal.txt
-tar cf $OUT/checkpoints.tar -C /tmp/sweep_pack . 2>> $L
+# two tars, each under the 16 MiB a returned file may have (about 2.2 MiB a checkpoint)
+packed=$(cd /tmp/sweep_pack && ls *.pt 2>/dev/null)
+half=$(( ($(echo $packed | wc -w) + 1) / 2 ))
+[ -n "$packed" ] && tar cf $OUT/checkpoints_a.tar -C /tmp/sweep_pack $(echo $packed | tr ' ' '\n' | head -$half) 2>> $L
+[ $(echo $packed | wc -w) -gt $half ] && tar cf $OUT/checkpoints_b.tar -C /tmp/sweep_pack $(echo $packed | tr ' ' '\n' | tail -n +$(( half + 1 ))) 2>> $L
 python - "$OUT/metrics.jsonl" $EXPS <<'EOF' 2>> $L
 import json, sys
 from pathlib import Path
