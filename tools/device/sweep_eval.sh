@@ -1,11 +1,11 @@
 # After sweep.sh, on the same warm machine: table 1 of the equal-budget checkpoints it listed in
-# /tmp/sweep/equal.txt, in sim50 for every run, then kf5hz for the SigLoMa and No BS-Noise runs
+# /tmp/sweep/equal.txt, in sim50 for every run but no_bs_noise (table 1's six rows), then kf5hz for the SigLoMa and No BS-Noise runs
 # (the paper's real-world comparison), then raw5hz (No KF) for SigLoMa, as far as LIMIT allows.
 here="$(dirname "$0")"
 source "$here/common.sh"
 LIMIT=${LIMIT:-300}
-ALL=$(cat /tmp/sweep/equal.txt)
 pick() { tr , '\n' < /tmp/sweep/equal.txt | grep -E "/($1)/" | paste -sd,; }
+ALL=$(tr , '\n' < /tmp/sweep/equal.txt | grep -v /no_bs_noise/ | paste -sd,)
 echo "== sweep_eval: $ALL" >> $L
 LIMIT=$(( LIMIT - $(el) )) CKPT=$ALL MODES=sim50 bash "$here/evaluate.sh" > /dev/null
 KF=$(pick "siglona|no_bs_noise")
