@@ -204,13 +204,24 @@ class PPO:
     def load_state_dict(self, state: dict):
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
-        self.optim.load_state_dict(state["optimizer"])
+        if "optimizer" in state:
+            self.optim.load_state_dict(state["optimizer"])
+        else:  # a stripped checkpoint (tools/ship_policy.py): the optimiser starts afresh
+            import warnings
+
+            warnings.warn("the checkpoint holds no optimiser state (a shipped policy?): Adam's moments "
+                          "start from zero", stacklevel=2)
         self.iteration = int(state["iteration"])
         self.frames = int(state["frames"])
         self.lr = float(state["lr"])
         self._set_lr(self.lr)
         if self.set_extra_state is not None and "extra" in state:
             self.set_extra_state(state["extra"])
+        elif self.set_extra_state is not None:
+            import warnings
+
+            warnings.warn("the checkpoint holds no env state (curriculum statistics, replay store): "
+                          "the env's starts afresh", stacklevel=2)
 
     def save(self, name: str = "checkpoint.pt", extra: dict | None = None) -> Path:
         """Write a checkpoint (rank 0 only when distributed)."""

@@ -81,6 +81,14 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
     ppo2.load_state_dict(state)
     ppo2.train()
     assert load_checkpoint(tmp_path / "b" / "checkpoint.pt")["iteration"] == 27
+    # a stripped checkpoint (no optimiser, as tools/ship_policy.py writes) resumes with a warning
+    stripped = {k: v for k, v in state.items() if k != "optimizer"}
+    ppo3 = PPO(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
+               PPOConfig(**{**cfg.__dict__, "max_iterations": 26}), run_dir=tmp_path / "c", progress=False)
+    with pytest.warns(UserWarning, match="no optimiser state"):
+        ppo3.load_state_dict(stripped)
+    assert ppo3.iteration == 25
+    torch.testing.assert_close(ppo3.actor.state_dict(), state["actor"])
 
 
 def _cfg(overrides):
