@@ -207,8 +207,6 @@ class PPO:
         if "optimizer" in state:
             self.optim.load_state_dict(state["optimizer"])
         else:  # a stripped checkpoint (tools/ship_policy.py): the optimiser starts afresh
-            import warnings
-
             warnings.warn("the checkpoint holds no optimiser state (a shipped policy?): Adam's moments "
                           "start from zero", stacklevel=2)
         self.iteration = int(state["iteration"])
@@ -218,8 +216,6 @@ class PPO:
         if self.set_extra_state is not None and "extra" in state:
             self.set_extra_state(state["extra"])
         elif self.set_extra_state is not None:
-            import warnings
-
             warnings.warn("the checkpoint holds no env state (curriculum statistics, replay store): "
                           "the env's starts afresh", stacklevel=2)
 

@@ -1,6 +1,6 @@
 # Table 1's ablation sweep on one GPU: the experiments of EXPS (default the six of table 1) trained
-# side by side, one process each, NENV worlds and at most ITERS iterations each (the same env-step
-# budget for every row), all stopped by one deadline (LIMIT s for the whole call). Back in $OUT:
+# side by side, one process each, NENV worlds and at most ITERS iterations each, all stopped by
+# one deadline (LIMIT s for the whole call). Back in $OUT:
 # log.txt, metrics.jsonl (every run's log lines, tagged "experiment"), checkpoints_{a,b}.tar (each run's
 # checkpoint without optimiser and replay store, <experiment>.pt, as tools/ship_policy.py writes it).
 # Equal budgets: every run keeps checkpoint_it<N>.pt each KEEP iterations; the packed checkpoints
@@ -32,7 +32,10 @@ mkdir -p /tmp/sweep_pack
 # the largest kept iteration that every run reached
 N=$(for e in $EXPS; do ls /tmp/sweep/$e/ | sed -n 's/^checkpoint_it0*\([0-9][0-9]*\)\.pt$/\1/p' | sort -n | tail -1; done \
     | sort -n | head -1)
-echo "== equal budget: iteration ${N:-none} (kept every $KEEP) is the last that every run reached" >> $L
+for e in $EXPS; do  # a run that kept nothing (it failed, or ran under KEEP iterations) is left out
+  ls /tmp/sweep/$e/checkpoint_it*.pt > /dev/null 2>&1 || echo "== $e kept no checkpoint: left out of the table" >> $L
+done
+echo "== equal budget: iteration ${N:-none} (kept every $KEEP) is the last that every run with kept checkpoints reached" >> $L
 : > /tmp/sweep/equal.txt
 for e in $EXPS; do
   { echo "-- $e"; tail -3 /tmp/sweep/$e.txt; } >> $L
