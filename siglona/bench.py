@@ -14,6 +14,9 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 * ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true`` and
   ``algo.compile_policy=true`` (``--iterations`` should then be >= 3: the first ones compile and
   record the CUDA graphs); ``*_collect_compile``: the collection of those iterations
+
+The SigLoMa rows use the task's defaults, so on CUDA its step after the physics is compiled
+(``task.compile: null``); ``--set task.compile=false`` times the eager step.
 """
 
 from __future__ import annotations

@@ -107,9 +107,17 @@ def test_reward_weights_scaled_by_the_policy_period():
 def test_compiled_task_step_equals_eager():
     # task.compile: the torch code after the physics as one compiled function gives the eager
     # step's observations, rewards and flags (float32 round-off), through the whole pipeline.
+    from siglona.envs.loco_manip import LocoManipConfig
+
+    # task.compile null (the default) is the eager step on the CPU (compiled on CUDA)
+    default = _env("sim50").base_env
+    assert default._after_physics == default._after_physics_eager
+    with pytest.raises(ValueError, match="task.compile"):
+        LocoManipConfig(compile="on")
     outs = []
     for comp in ("false", "true"):
         env = _env("sim50", [f"task.compile={comp}"], stagger=True)
+        assert (env.base_env._after_physics == env.base_env._after_physics_eager) is (comp == "false")
         env.set_seed(5)
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))

@@ -10,7 +10,7 @@ base: go2                 # the simulated Go2 under the learned low-level contro
 controller: default       # shipped siglona/assets/go2_controller.pt, else outputs/controllers/go2_controller.pt; or a path (TorchScript too)
 controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
-compile: false            # torch.compile the task's torch code after the physics of each step
+compile: null             # torch.compile the task's torch code after the physics of each step; null: on for CUDA
 objects:
   names: [cuboid, sphere, cylinder, box, basket]
   variants: 32

@@ -98,8 +98,10 @@ class LocoManipConfig:
     controller_obs_size: int | None = None  # input width of a TorchScript controller
     min_gravity_z: float = -0.5
     # torch.compile the task's torch code after the physics of each step (state, success,
-    # rewards, curriculum, statistics, observation): fewer, fused kernels; compiles at the first step
-    compile: bool = False
+    # rewards, curriculum, statistics, observation): fewer, fused kernels; compiles at the first step.
+    # None: on for CUDA (1.37x for the env step, 1.23x for the compiled PPO iteration at 8192 worlds
+    # on an H100), off on the CPU
+    compile: bool | None = None
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -121,6 +123,8 @@ class LocoManipConfig:
             raise ValueError(f"task.success_end must be truncate or terminate, got {self.success_end!r}")
         if self.base not in ("go2", "ideal"):
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
+        if self.compile not in (None, True, False):
+            raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
 
 
 PROPRIO_SIZE = 3 + 3 + 3 + 4 + 3  # gravity, lin vel, ang vel, previous action, task one-hot
@@ -166,7 +170,8 @@ class LocoManipEnv(BatchedEnv):
         scale = self.dt if cfg.reward.dt_scale else 1.0
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
-        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False) if cfg.compile
+        use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
+        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False) if use_compile
                                else self._after_physics_eager)
 
         cam = cfg.robot.camera
