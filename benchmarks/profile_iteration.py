@@ -57,19 +57,22 @@ def main(argv=None):
     ap.add_argument("--controller", default="default")
     ap.add_argument("--json", default=None)
     ap.add_argument("--top", type=int, default=8)
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="config overrides, e.g. task.compile=false matmul_precision=highest")
     args = ap.parse_args(argv)
     from hydra import compose, initialize_config_dir
 
     from siglona.config import from_dict, to_container
     from siglona.modules import build_policy
     from siglona.ppo import PPO, PPOConfig
-    from siglona.runner import make_env
+    from siglona.runner import apply_matmul_precision, make_env
 
     dev = args.device
     n = args.num_envs or (16384 if torch.device(dev).type == "cuda" else 32)
     with initialize_config_dir(str(ROOT / "conf"), version_base=None):
         cfg = compose("config", [f"device={dev}", f"env.num_envs={n}", "+experiment=siglona",
-                                 f"task.controller={args.controller}", "logger.backends=[csv]"])
+                                 f"task.controller={args.controller}", "logger.backends=[csv]", *args.set])
+    apply_matmul_precision(cfg, dev)  # as training does (TF32 on CUDA by default)
     env = make_env(cfg, dev)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in parts.primers:
@@ -104,8 +107,9 @@ def main(argv=None):
     regions = [("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
                (f"rollout of {algo.steps_per_env} steps", collect, 2), ("PPO update (one batch)", update, 2)]
     name = torch.cuda.get_device_name(dev) if torch.device(dev).type == "cuda" else "cpu"
-    out = {"device": name, "num_envs": n, "compile": args.compile, "regions": {}}
-    print(f"siglona profile on {name}, {n} worlds, compile={args.compile}")
+    out = {"device": name, "num_envs": n, "compile": args.compile, "overrides": args.set, "regions": {}}
+    extra = f", {' '.join(args.set)}" if args.set else ""
+    print(f"siglona profile on {name}, {n} worlds, compile={args.compile}{extra}")
     print(f"{'region':<26}{'wall ms':>10}{'GPU kernel ms':>15}{'GPU busy':>10}{'launches':>10}")
     for label, fn, calls in regions:
         r = measure(fn, calls, dev, args.top)

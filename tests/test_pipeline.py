@@ -114,6 +114,8 @@ def test_compiled_task_step_equals_eager():
     assert default._after_physics == default._after_physics_eager
     with pytest.raises(ValueError, match="task.compile"):
         LocoManipConfig(compile="on")
+    with pytest.raises(ValueError, match="task.compile_mode"):
+        LocoManipConfig(compile_mode="fast")
     outs = []
     for comp in ("false", "true"):
         env = _env("sim50", [f"task.compile={comp}"], stagger=True)

@@ -102,6 +102,9 @@ class LocoManipConfig:
     # None: on for CUDA (1.37x for the env step, 1.23x for the compiled PPO iteration at 8192 worlds
     # on an H100), off on the CPU
     compile: bool | None = None
+    # torch.compile mode of that step: None (inductor's default) or "reduce-overhead" (CUDA graphs
+    # where inductor can record them), "max-autotune", ...
+    compile_mode: str | None = None
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -125,6 +128,9 @@ class LocoManipConfig:
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
         if self.compile not in (None, True, False):
             raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
+        modes = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+        if self.compile_mode not in modes:
+            raise ValueError(f"task.compile_mode must be one of {modes}, got {self.compile_mode!r}")
 
 
 PROPRIO_SIZE = 3 + 3 + 3 + 4 + 3  # gravity, lin vel, ang vel, previous action, task one-hot
@@ -171,8 +177,8 @@ class LocoManipEnv(BatchedEnv):
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
         use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
-        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False) if use_compile
-                               else self._after_physics_eager)
+        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False, mode=cfg.compile_mode)
+                               if use_compile else self._after_physics_eager)
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
