@@ -8,6 +8,13 @@
 # comma-separated in /tmp/sweep/equal.txt for the next call on the same machine:
 # CKPT=$(cat /tmp/sweep/equal.txt) MODES=sim50 bash tools/device/evaluate.sh
 # SWEEP_ARGS: overrides for every run (device=cpu to try it here); SEED: the runs' seed.
+# Continuing a sweep: RESUME_FROM=<dir> resumes each run from <dir>/<experiment>.pt where that
+# exists (full checkpoints: optimiser, curriculum). Every call leaves the full checkpoints of the
+# equal-budget iteration in /tmp/sweep_resume (RESUME_FROM=/tmp/sweep_resume for the next call on the
+# same machine); with FULL=1 they come back too, as full_a.tar, full_b.tar, ... (under 15 MiB
+# each) in place of the stripped checkpoints (tools/ship_policy.py strips them here). Unpacked into
+# an ignored folder (.sweep/), carried, and named in RESUME_FROM, they continue the sweep in a later
+# session.
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-570}
 EXPS=${EXPS:-siglona enc_mlp enc_gru no_tcn no_asc no_hint}
@@ -20,10 +27,19 @@ mkdir -p /tmp/sweep
 echo "== sweep of $EXPS: $NENV worlds, at most $ITERS iterations each, deadline in $(( DEADLINE - $(date +%s) )) s" >> $L
 pids=""
 for e in $EXPS; do
+  res=""
+  if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/$e.pt" ]; then
+    cp "$RESUME_FROM/$e.pt" /tmp/sweep/$e.resume.pt  # the run dir's own files may replace the source
+    res="resume=/tmp/sweep/$e.resume.pt"
+  fi
+  # a run dir of an earlier call on this machine moves aside: the equal-budget iteration below
+  # must see only this call's kept checkpoints
+  [ -d /tmp/sweep/$e ] && mkdir -p /tmp/sweep_old && mv /tmp/sweep/$e /tmp/sweep_old/$e.$T0
+  echo "== $e: ${res:-from scratch}" >> $L
   OMP_NUM_THREADS=${THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
     algo.max_iterations=$ITERS algo.deadline=$DEADLINE algo.log_every=10 algo.save_every=25 algo.keep_every=$KEEP \
     logger.video_every=0 hydra.run.dir=/tmp/sweep/$e hydra.output_subdir=null logger.backends=[csv] \
-    ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
+    $res ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
   pids="$pids $!"
 done
 for p in $pids; do wait $p; done
@@ -37,20 +53,24 @@ for e in $EXPS; do  # a run that kept nothing (it failed, or ran under KEEP iter
 done
 echo "== equal budget: iteration ${N:-none} (kept every $KEEP) is the last that every run with kept checkpoints reached" >> $L
 : > /tmp/sweep/equal.txt
+rm -rf /tmp/sweep_resume && mkdir -p /tmp/sweep_resume
 for e in $EXPS; do
   { echo "-- $e"; tail -3 /tmp/sweep/$e.txt; } >> $L
   c=/tmp/sweep/$e/checkpoint_it$(printf %06d ${N:-0}).pt
-  [ -f $c ] || continue
-  python tools/ship_policy.py $c --out /tmp/sweep_pack/$e.pt \
+  if [ ! -f $c ]; then  # e.g. a run resumed past N beside one from scratch
+    ls /tmp/sweep/$e/checkpoint_it*.pt > /dev/null 2>&1 && echo "== $e has no checkpoint at iteration $N: left out" >> $L
+    continue
+  fi
+  cp $c /tmp/sweep_resume/$e.pt
+  [ "${FULL:-0}" = 1 ] || python tools/ship_policy.py $c --out /tmp/sweep_pack/$e.pt \
     --note "sweep: $e, iteration $N, $NENV worlds, seed $SEED, commit ${SIGLONA_COMMIT:-?}" >> $L 2>&1
   echo -n "${c}," >> /tmp/sweep/equal.txt
 done
 sed -i 's/,$//' /tmp/sweep/equal.txt
-# two tars, each under the 16 MiB a returned file may have (about 2.2 MiB a checkpoint)
-packed=$(cd /tmp/sweep_pack && ls *.pt 2>/dev/null)
-half=$(( ($(echo $packed | wc -w) + 1) / 2 ))
-[ -n "$packed" ] && tar cf $OUT/checkpoints_a.tar -C /tmp/sweep_pack $(echo $packed | tr ' ' '\n' | head -$half) 2>> $L
-[ $(echo $packed | wc -w) -gt $half ] && tar cf $OUT/checkpoints_b.tar -C /tmp/sweep_pack $(echo $packed | tr ' ' '\n' | tail -n +$(( half + 1 ))) 2>> $L
+# tars under the 16 MiB a returned file may have: the stripped checkpoints (about 2.2 MiB each) as
+# checkpoints_a.tar, ..., or with FULL=1 the full ones (about 7 MiB each) as full_a.tar, ...
+if [ "${FULL:-0}" = 1 ]; then src=/tmp/sweep_resume; pre=full; else src=/tmp/sweep_pack; pre=checkpoints; fi
+python tools/device/pack.py "$src" "$OUT" "$pre" >> $L 2>&1
 python - "$OUT/metrics.jsonl" $EXPS <<'EOF' 2>> $L
 import json, sys
 from pathlib import Path
