@@ -7,7 +7,8 @@
 # are those of the largest N that every run reached (the same env steps for every row), listed
 # comma-separated in /tmp/sweep/equal.txt for the next call on the same machine:
 # CKPT=$(cat /tmp/sweep/equal.txt) MODES=sim50 bash tools/device/evaluate.sh
-# SWEEP_ARGS: overrides for every run (device=cpu to try it here); SEED: the runs' seed.
+# SWEEP_ARGS: overrides for every run (device=cpu to try it here); SEED: the runs' seed. On a machine of
+# several GPUs the runs take them in turn (NGPU, default: all the machine has).
 # Continuing a sweep: RESUME_FROM=<dir> resumes each run from <dir>/<experiment>.pt where that
 # exists (full checkpoints: optimiser, curriculum). Every call leaves the full checkpoints of the
 # equal-budget iteration in /tmp/sweep_resume (RESUME_FROM=/tmp/sweep_resume for the next call on the
@@ -26,6 +27,10 @@ DEADLINE=$(( T0 + LIMIT - ${PACK_S:-40} ))
 mkdir -p /tmp/sweep
 echo "== sweep of $EXPS: $NENV worlds, at most $ITERS iterations each, deadline in $(( DEADLINE - $(date +%s) )) s" >> $L
 pids=""
+# on a machine of several GPUs the runs take them in turn (NGPU: how many; default all it has)
+NGPU=${NGPU:-$(nvidia-smi -L 2>/dev/null | grep -c '^GPU' || true)}
+[ "${NGPU:-0}" -ge 1 ] 2>/dev/null || NGPU=1
+i=0
 for e in $EXPS; do
   res=""
   if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/$e.pt" ]; then
@@ -35,8 +40,9 @@ for e in $EXPS; do
   # a run dir of an earlier call on this machine moves aside: the equal-budget iteration below
   # must see only this call's kept checkpoints
   [ -d /tmp/sweep/$e ] && mkdir -p /tmp/sweep_old && mv /tmp/sweep/$e /tmp/sweep_old/$e.$T0
-  echo "== $e: ${res:-from scratch}" >> $L
-  OMP_NUM_THREADS=${THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
+  gpu=$(( i % NGPU )); i=$(( i + 1 ))
+  echo "== $e: ${res:-from scratch}, GPU $gpu of $NGPU" >> $L
+  CUDA_VISIBLE_DEVICES=$gpu OMP_NUM_THREADS=${THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
     algo.max_iterations=$ITERS algo.deadline=$DEADLINE algo.log_every=10 algo.save_every=25 algo.keep_every=$KEEP \
     logger.video_every=0 hydra.run.dir=/tmp/sweep/$e hydra.output_subdir=null logger.backends=[csv] \
     $res ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
@@ -44,7 +50,7 @@ for e in $EXPS; do
 done
 for p in $pids; do wait $p; done
 echo "== training done at $(el)s" >> $L
-mkdir -p /tmp/sweep_pack
+rm -rf /tmp/sweep_pack && mkdir -p /tmp/sweep_pack  # only this call's checkpoints
 # the largest kept iteration that every run reached
 N=$(for e in $EXPS; do ls /tmp/sweep/$e/ | sed -n 's/^checkpoint_it0*\([0-9][0-9]*\)\.pt$/\1/p' | sort -n | tail -1; done \
     | sort -n | head -1)
