@@ -61,6 +61,10 @@ class PPOConfig:
     # captured as a CUDA graph (Collector(cudagraph_policy=), tensordict's CudaGraphModule)
     compile_policy: bool = False
     cudagraph_policy: bool = False
+    # mixed precision of the update: None (float32; TF32 products per matmul_precision) or "bf16"
+    # (the loss's forward under torch.autocast(bfloat16); parameters, Adam, GAE and collection stay
+    # float32, and the policy's outputs are cast back to float32). Not for recurrent policies.
+    amp: str | None = None
 
     def __post_init__(self):
         for name in ("steps_per_env", "num_minibatches", "epochs", "max_iterations", "save_every",
@@ -79,6 +83,8 @@ class PPOConfig:
             raise ValueError(f"algo.compile must be true, false or null (on for CUDA), got {self.compile!r}")
         if self.compile_mode not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
             raise ValueError(f"algo.compile_mode must be a torch.compile mode or null, got {self.compile_mode!r}")
+        if self.amp not in (None, "bf16"):
+            raise ValueError(f"algo.amp must be null or bf16, got {self.amp!r}")
         if self.loss_critic_type not in ("l1", "l2", "smooth_l1"):
             raise ValueError(f"algo.loss_critic_type must be l1, l2 or smooth_l1, got {self.loss_critic_type!r}")
 
@@ -162,6 +168,9 @@ class PPO:
             self._loss_fn = torch.compile(self.loss, mode=mode)
             # CUDA-graph trees: each minibatch's forward + backward is one step of the tree
             self._mark_step = mode == "reduce-overhead" and torch.device(self.device).type == "cuda"
+        if cfg.amp is not None and self.recurrent:
+            raise ValueError("algo.amp does not support recurrent (gru) policies")
+        self._amp = cfg.amp == "bf16"
         if cfg.cudagraph_policy and torch.device(self.device).type != "cuda":
             raise ValueError(f"algo.cudagraph_policy needs a CUDA device, the env is on {self.device}")
         self._compiled_ok = False  # set once the first compiled minibatch ran
@@ -255,7 +264,8 @@ class PPO:
         return set_recurrent_mode(True) if self.recurrent else contextlib.nullcontext()
 
     def _backward(self, fn, mb: TensorDictBase) -> TensorDictBase:
-        with self._recurrent_mode():
+        amp = torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self._amp)
+        with self._recurrent_mode(), amp:
             out = fn(mb)
         total = out["loss_objective"] + out["loss_critic"]
         if "loss_entropy" in out.keys():

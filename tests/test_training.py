@@ -401,3 +401,42 @@ def test_compile_default_follows_the_device():
     assert PPOConfig().compile is None and ppo._loss_fn is ppo.loss
     with pytest.raises(ValueError, match="algo.compile"):
         PPOConfig(compile="yes")
+
+
+def test_bf16_update_matches_float32(tmp_path):
+    """algo.amp=bf16: the same minibatch gives nearly the same losses and gradients as float32
+    (bfloat16 products, so not bit-identical: the autocast is really on), with float32 policy
+    outputs and log-probabilities."""
+    torch.manual_seed(0)
+    env = PointMass()
+    policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
+              "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    ppos = []
+    for amp in (None, "bf16"):
+        parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
+        ppos.append(PPO(env, parts, PPOConfig(steps_per_env=20, amp=amp), run_dir=tmp_path / str(amp),
+                        progress=False))
+    ppos[1].loss.load_state_dict(ppos[0].loss.state_dict())
+    with torch.no_grad():
+        batch = env.rollout(20, ppos[0].actor, break_when_any_done=False)
+        ppos[0].gae(batch)
+    mb = batch.reshape(-1)
+    with torch.no_grad():
+        v32 = ppos[1].critic(mb.clone())["state_value"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            td = ppos[1].actor(mb[:8].clone())
+            v16 = ppos[1].critic(mb.clone())["state_value"]
+    assert td["loc"].dtype == td["scale"].dtype == td["action_log_prob"].dtype == v16.dtype == torch.float32
+    rel = ((v16 - v32).abs().max() / v32.abs().max()).item()
+    assert 1e-4 < rel < 5e-2, rel  # bfloat16 products (8 bits of mantissa), not float32 ones
+    losses, grads = [], []
+    for ppo in ppos:
+        ppo.loss.train()
+        out = ppo._backward(ppo.loss, mb.clone())
+        losses.append(torch.stack([out[k].detach() for k in ("loss_objective", "loss_critic")]))
+        grads.append(torch.cat([p.grad.flatten() for p in ppo.loss.parameters() if p.grad is not None]))
+    torch.testing.assert_close(losses[1], losses[0], rtol=0.03, atol=1e-3)
+    cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
+    assert cos > 0.99, cos
+    with pytest.raises(ValueError, match="algo.amp"):
+        PPOConfig(amp="fp16")

@@ -27,3 +27,4 @@ compile: null       # torch.compile the loss (forward + backward) of each miniba
 compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
 compile_policy: false    # torch.compile the collector's policy call (torchrl Collector(compile_policy=))
 cudagraph_policy: false  # capture it as a CUDA graph (Collector(cudagraph_policy=); CUDA only)
+amp: null           # bf16: the update's loss forward under torch.autocast(bfloat16) (opt-in, not timed on a GPU yet)

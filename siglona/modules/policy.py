@@ -331,7 +331,15 @@ class ActorHead(nn.Module):
         self.scale = AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=math.log(init_std))
 
     def forward(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.scale(self.mlp(feature))
+        # float32 out under autocast (algo.amp), so that log-probabilities and PPO's ratio stay exact
+        return self.scale(self.mlp(feature).float())
+
+
+class Float32(nn.Module):
+    """``x.float()``: the last layer of a value MLP, float32 out under autocast (a no-op otherwise)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.float()
 
 
 @dataclass
@@ -508,6 +516,7 @@ def build_policy(
         c, "critic", critic_keys, read(critic_keys), shapes, critic_extra, device
     )
     value_net = make_mlp(critic_enc.core.out_features, c["critic_hidden"], c["activation"], out_features=1)
+    value_net.append(Float32())  # no parameters: the state dict's keys stay those of the MLP
     critic_modules = [] if normalizer is None else [normalizer.subset(critic_keys)]
     critic_modules += [critic_enc, ValueOperator(value_net, in_keys=[CRITIC_FEATURE_KEY], out_keys=["state_value"])]
     critic = TensorDictSequential(*critic_modules)
