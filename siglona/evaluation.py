@@ -60,6 +60,10 @@ class EvalConfig:
     wandb_table: bool = True
     # Low-level controller of the evaluation; None: the file each checkpoint was trained with.
     controller: str | None = None
+    # torch.compile the task step (task.compile) here too. Off by default: table 1 is about 900
+    # steps per checkpoint (3 runs of 300), likely too few to earn back a compile for every new env,
+    # and every table 1 so far was measured with the eager step.
+    compile_task: bool = False
 
     def __post_init__(self):
         if self.runs <= 0 or self.trials <= 0:
@@ -211,6 +215,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
             tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
         tcfg.task.asc.enabled = False
         tcfg.task.stagger_start = False  # every trial a whole episode
+        tcfg.task.compile = bool(ecfg.compile_task)
         if ecfg.controller is not None:
             tcfg.task.controller = ecfg.controller
         elif tcfg.task.controller != "default" and not Path(str(tcfg.task.controller)).is_file():

@@ -263,7 +263,7 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
 
 
 @pytest.mark.needs_go2
-def test_shipped_policy_evaluates_out_of_the_box(tmp_path):
+def test_shipped_policy_evaluates_out_of_the_box(tmp_path, monkeypatch):
     # `python evaluate.py` with no checkpoint: the shipped GPU-trained SigLoMa policy (with the
     # shipped controller it names) loads with weights_only and runs table 1's trials on this CPU.
     from siglona.evaluation import evaluate, shipped_policy_path
@@ -273,9 +273,16 @@ def test_shipped_policy_evaluates_out_of_the_box(tmp_path):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         ecfg = compose("evaluate", overrides=["device=cpu", "eval.runs=1", "eval.trials=2", "eval.objects=[sphere]",
                                               "eval.wandb_table=false", "logger.backends=[csv]"])
+    import siglona.pipeline as pipeline
+
+    built = []
+    make = pipeline.make_siglona_env
+    monkeypatch.setattr(pipeline, "make_siglona_env",
+                        lambda tcfg, dev: built.append(tcfg.task.compile) or make(tcfg, dev))
     rows = evaluate(ecfg, tmp_path / "ev")
     (row,) = rows.values()
     assert set(row) == {"sphere"} and row["sphere"]["runs"][0] in (0.0, 50.0, 100.0)
+    assert built == [False]  # eval.compile_task=false: the task step eager, on any device
 
 
 def test_commit_override(monkeypatch):
