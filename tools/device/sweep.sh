@@ -42,7 +42,8 @@ for e in $EXPS; do
   [ -d /tmp/sweep/$e ] && mkdir -p /tmp/sweep_old && mv /tmp/sweep/$e /tmp/sweep_old/$e.$T0
   gpu=$(( i % NGPU )); i=$(( i + 1 ))
   echo "== $e: ${res:-from scratch}, GPU $gpu of $NGPU" >> $L
-  CUDA_VISIBLE_DEVICES=$gpu OMP_NUM_THREADS=${THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
+  # inductor's compile workers: a few per run, not one per core for each of seven runs at once
+  CUDA_VISIBLE_DEVICES=$gpu OMP_NUM_THREADS=${THREADS:-2} TORCHINDUCTOR_COMPILE_THREADS=${COMPILE_THREADS:-2} python train.py +experiment=$e seed=$SEED env.num_envs=$NENV \
     algo.max_iterations=$ITERS algo.deadline=$DEADLINE algo.log_every=10 algo.save_every=25 algo.keep_every=$KEEP \
     logger.video_every=0 hydra.run.dir=/tmp/sweep/$e hydra.output_subdir=null logger.backends=[csv] \
     $res ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
