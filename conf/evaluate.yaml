@@ -15,6 +15,7 @@ eval:
   deterministic: true
   wandb_table: true
   controller: null    # low-level controller (null: the one each checkpoint was trained with)
+  parallel_runs: true # the runs side by side in one env (runs x objects x trials worlds); false: one after another
   compile_task: false # torch.compile the task step (off: ~900 steps per checkpoint, likely too few to earn back its compile)
 
 hydra:

@@ -60,6 +60,10 @@ class EvalConfig:
     wandb_table: bool = True
     # Low-level controller of the evaluation; None: the file each checkpoint was trained with.
     controller: str | None = None
+    # all runs side by side in one env of runs x objects x trials worlds (one rollout: on a GPU the
+    # step is bound by launches, so about runs x faster), or one run after the other (False; each
+    # run then reseeds with seed + run). The trials differ between the two, not their distribution.
+    parallel_runs: bool = True
     # torch.compile the task step (task.compile) here too. Off by default: table 1 is about 900
     # steps per checkpoint (3 runs of 300), likely too few to earn back a compile for every new env,
     # and every table 1 so far was measured with the eager step.
@@ -101,6 +105,12 @@ def run_trials(env, policy, objects_per_world: torch.Tensor, max_steps: int, det
         if (t + 1) % check_every == 0 and bool(finished.all()):  # a sync every check_every steps
             break
     return success
+
+
+def trial_layout(n_objects: int, trials: int, runs: int = 1) -> torch.Tensor:
+    """Object index of every world for ``runs`` x ``n_objects`` x ``trials`` worlds, run-major:
+    world ``(r * n_objects + o) * trials + t`` is trial ``t`` of object ``o`` in run ``r``."""
+    return torch.arange(n_objects).repeat_interleave(trials).repeat(runs)
 
 
 def summarize(successes: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -191,7 +201,8 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     apply_matmul_precision(cfg, device)
     objects = list(ecfg.objects)
     n_obj = len(objects)
-    per_world = torch.arange(n_obj).repeat_interleave(ecfg.trials)
+    side = ecfg.runs if ecfg.parallel_runs else 1  # runs in one rollout
+    per_world = trial_layout(n_obj, ecfg.trials, side)
     rows: dict[str, dict] = {}
     try:
         from tqdm.auto import tqdm
@@ -207,7 +218,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
         tcfg = OmegaConf.create(json.loads(meta["config"]))
         tcfg.device = device
         tcfg.seed = ecfg.seed
-        tcfg.env.num_envs = n_obj * ecfg.trials
+        tcfg.env.num_envs = side * n_obj * ecfg.trials
         tcfg.perception = OmegaConf.create(to_container(cfg.perception))
         tcfg.task.objects.names = objects
         tcfg.task.objects.variants = 1
@@ -228,13 +239,14 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
             env.append_transform(t)
         max_steps = env.base_env.max_steps
         succ = {o: [] for o in objects}
-        for r in range(ecfg.runs):
+        for r in range(0, ecfg.runs, side):
             env.set_seed(ecfg.seed + r)
-            s = run_trials(env, policy, per_world, max_steps, ecfg.deterministic).view(n_obj, ecfg.trials).cpu()
-            for i, o in enumerate(objects):
-                succ[o].append(s[i].numpy())
+            s = run_trials(env, policy, per_world, max_steps, ecfg.deterministic).view(side, n_obj, ecfg.trials).cpu()
+            for k in range(side):
+                for i, o in enumerate(objects):
+                    succ[o].append(s[k, i].numpy())
             if bar is not None:
-                bar.update(1)
+                bar.update(side)
         name = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
         if name in rows:
             name = f"{name} [{ckpt}]"

@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from siglona.evaluation import PAPER_TABLE1, TABLE1_OBJECTS, format_table, run_trials, summarize
+from siglona.evaluation import PAPER_TABLE1, TABLE1_OBJECTS, format_table, run_trials, summarize, trial_layout
 
 
 class Scripted(EnvBase):
@@ -69,6 +69,21 @@ def test_bookkeeping_runs_by_trials():
     assert res["o0"]["mean"] == 100.0 and res["o2"]["mean"] == 100.0 and res["o3"]["mean"] == 0.0
     # object 1: worlds 100..199, those with index % 4 == 0 succeed -> 25 %, in every run
     assert res["o1"]["runs"] == [25.0, 25.0, 25.0] and res["o1"]["std"] == 0.0
+
+
+def test_bookkeeping_runs_side_by_side():
+    # eval.parallel_runs: the 3 runs as 3 x 4 x 100 worlds of one rollout, split run-major
+    objects, runs, trials = 4, 3, 100
+    per_world = trial_layout(objects, trials, runs)
+    assert per_world.shape == (runs * objects * trials,)
+    assert per_world[:trials].eq(0).all() and per_world[trials * objects: trials * (objects + 1)].eq(0).all()
+    assert per_world[trials * (objects - 1): trials * objects].eq(objects - 1).all()
+    env = Scripted(runs * objects * trials)
+    policy = lambda td: td.set("action", torch.zeros(td.batch_size[0], 1))  # noqa: E731
+    s = run_trials(env, policy, per_world, max_steps=20, check_every=5).view(runs, objects, trials)
+    res = summarize({f"o{i}": s[:, i].numpy() for i in range(objects)})
+    assert res["o0"]["mean"] == 100.0 and res["o2"]["mean"] == 100.0 and res["o3"]["mean"] == 0.0
+    assert res["o1"]["runs"] == [25.0, 25.0, 25.0]
 
 
 def test_summary_mean_and_std():
