@@ -111,7 +111,7 @@ def test_compiled_task_step_equals_eager():
 
     # task.compile null (the default) is the eager step on the CPU (compiled on CUDA)
     default = _env("sim50").base_env
-    assert default._after_physics == default._after_physics_eager
+    assert default._compiled_step is None
     with pytest.raises(ValueError, match="task.compile"):
         LocoManipConfig(compile="on")
     with pytest.raises(ValueError, match="task.compile_mode"):
@@ -119,7 +119,7 @@ def test_compiled_task_step_equals_eager():
     outs = []
     for comp in ("false", "true"):
         env = _env("sim50", [f"task.compile={comp}"], stagger=True)
-        assert (env.base_env._after_physics == env.base_env._after_physics_eager) is (comp == "false")
+        assert (env.base_env._compiled_step is None) is (comp == "false")
         env.set_seed(5)
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))
@@ -129,6 +129,19 @@ def test_compiled_task_step_equals_eager():
         torch.testing.assert_close(compiled["next", key], eager["next", key], rtol=1e-4, atol=1e-5, msg=key)
     for key in ("done", "terminated", "truncated", "success", "task_type"):
         assert torch.equal(compiled["next", key], eager["next", key]), key
+    # a compiled step that fails on its first call: one warning, then the eager step
+    env = _env("sim50", ["task.compile=true"], stagger=True)
+
+    def broken(*args):
+        raise RuntimeError("no backend")
+
+    env.base_env._compiled_step = broken
+    env.set_seed(5)
+    torch.manual_seed(2)
+    with pytest.warns(UserWarning, match="task.compile.*no backend"):
+        fallback = env.rollout(15, break_when_any_done=False)
+    assert env.base_env._compiled_step is None
+    torch.testing.assert_close(fallback["next", "reward"], eager["next", "reward"])
 
 
 def test_sigma_compile_default_follows_the_device():

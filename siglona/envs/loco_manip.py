@@ -177,8 +177,9 @@ class LocoManipEnv(BatchedEnv):
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
         use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
-        self._after_physics = (torch.compile(self._after_physics_eager, dynamic=False, mode=cfg.compile_mode)
-                               if use_compile else self._after_physics_eager)
+        self._compiled_step = (torch.compile(self._after_physics_eager, dynamic=False, mode=cfg.compile_mode)
+                               if use_compile else None)
+        self._compiled_ok = False  # set once the compiled step ran
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
@@ -406,6 +407,26 @@ class LocoManipEnv(BatchedEnv):
         noise = self._randn(self.cfg.num_envs, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
         out = self._after_physics(action, clipped, noise)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _after_physics(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None) -> dict:
+        """The step after the physics, compiled when ``task.compile`` is on. If the compiled step
+        fails on its first call (an op or backend this machine's compiler cannot handle), the env
+        goes on eagerly after one warning that names the error."""
+        if self._compiled_step is None:
+            return self._after_physics_eager(action, clipped, noise)
+        if self._compiled_ok:
+            return self._compiled_step(action, clipped, noise)
+        try:
+            out = self._compiled_step(action, clipped, noise)
+        except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
+            import warnings
+
+            warnings.warn(f"task.compile: the compiled task step failed on its first call "
+                          f"({type(err).__name__}: {str(err)[:300]}); continuing with the eager step")
+            self._compiled_step = None
+            return self._after_physics_eager(action, clipped, noise)
+        self._compiled_ok = True
+        return out
 
     def _after_physics_eager(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None) -> dict:
         """Everything of a step after the physics, on tensors only (``task.compile`` compiles it)."""
