@@ -182,13 +182,48 @@ def load_policy_from_checkpoint(path: str | Path, env, device):
     return policy, parts, train_cfg, state
 
 
+def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
+    """The evaluation env of table 1 for ``ckpt`` (its training config, with the evaluation's
+    perception, objects, seed and controller; no curriculum, no staggered starts) and its actor:
+    ``(env, policy, parts, train_cfg)``."""
+    from omegaconf import OmegaConf
+
+    from .config import to_container
+    from .pipeline import make_siglona_env
+    from .ppo import load_checkpoint
+
+    meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
+    if "config" not in meta:
+        raise ValueError(f"{ckpt} holds no training config (meta.config)")
+    tcfg = OmegaConf.create(json.loads(meta["config"]))
+    tcfg.device = device
+    tcfg.seed = ecfg.seed
+    tcfg.env.num_envs = num_worlds
+    tcfg.perception = OmegaConf.create(to_container(cfg.perception))
+    tcfg.task.objects.names = list(ecfg.objects)
+    tcfg.task.objects.variants = 1
+    if cfg.task.objects.get("objects_dir"):
+        tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
+    tcfg.task.asc.enabled = False
+    tcfg.task.stagger_start = False  # every trial a whole episode
+    tcfg.task.compile = bool(ecfg.compile_task)
+    if ecfg.controller is not None:
+        tcfg.task.controller = ecfg.controller
+    elif tcfg.task.controller != "default" and not Path(str(tcfg.task.controller)).is_file():
+        raise FileNotFoundError(
+            f"{ckpt} was trained with the controller {tcfg.task.controller}, which is not on this "
+            "machine: pass eval.controller=<file> (or eval.controller=default for the shipped one)")
+    env = make_siglona_env(tcfg, device)
+    policy, parts, train_cfg, _ = load_policy_from_checkpoint(ckpt, env, device)
+    for t in parts.make_primers() if parts.recurrent else []:
+        env.append_transform(t)
+    return env, policy, parts, train_cfg
+
+
 def evaluate(cfg, run_dir: str | Path) -> dict:
     """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
     ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
-    from omegaconf import OmegaConf
-
     from .config import from_dict, to_container
-    from .pipeline import make_siglona_env
     from .runner import _resolve_device, apply_matmul_precision
 
     run_dir = Path(run_dir)
@@ -210,33 +245,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
         tqdm = None
     bar = tqdm(total=len(ecfg.checkpoints) * ecfg.runs, unit="run") if tqdm else None
     for ckpt in checkpoints:
-        from .ppo import load_checkpoint
-
-        meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
-        if "config" not in meta:
-            raise ValueError(f"{ckpt} holds no training config (meta.config)")
-        tcfg = OmegaConf.create(json.loads(meta["config"]))
-        tcfg.device = device
-        tcfg.seed = ecfg.seed
-        tcfg.env.num_envs = side * n_obj * ecfg.trials
-        tcfg.perception = OmegaConf.create(to_container(cfg.perception))
-        tcfg.task.objects.names = objects
-        tcfg.task.objects.variants = 1
-        if cfg.task.objects.get("objects_dir"):
-            tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
-        tcfg.task.asc.enabled = False
-        tcfg.task.stagger_start = False  # every trial a whole episode
-        tcfg.task.compile = bool(ecfg.compile_task)
-        if ecfg.controller is not None:
-            tcfg.task.controller = ecfg.controller
-        elif tcfg.task.controller != "default" and not Path(str(tcfg.task.controller)).is_file():
-            raise FileNotFoundError(
-                f"{ckpt} was trained with the controller {tcfg.task.controller}, which is not on this "
-                "machine: pass eval.controller=<file> (or eval.controller=default for the shipped one)")
-        env = make_siglona_env(tcfg, device)
-        policy, parts, train_cfg, _ = load_policy_from_checkpoint(ckpt, env, device)
-        for t in parts.make_primers() if parts.recurrent else []:
-            env.append_transform(t)
+        env, policy, _, train_cfg = trial_env(ckpt, cfg, ecfg, device, side * n_obj * ecfg.trials)
         max_steps = env.base_env.max_steps
         succ = {o: [] for o in objects}
         for r in range(0, ecfg.runs, side):

@@ -1,0 +1,102 @@
+"""The tools: tools/device/pack.py (checkpoints into tars under the returned-file limit) and
+tools/failure_modes.py (how table 1's trials end)."""
+
+import importlib.util
+import tarfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _pack():
+    spec = importlib.util.spec_from_file_location("pack", ROOT / "tools" / "device" / "pack.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_pack_keeps_whole_files_under_the_limit(tmp_path):
+    src, out = tmp_path / "src", tmp_path / "out"
+    src.mkdir(), out.mkdir()
+    sizes = {"a.pt": 7, "b.pt": 7, "c.pt": 7, "d.pt": 2, "e.pt": 20}  # KiB; e alone exceeds 15
+    for name, kib in sizes.items():
+        (src / name).write_bytes(bytes([len(name)]) * (kib * 1024))
+    (src / "notes.txt").write_text("not a checkpoint")
+    assert _pack().main([str(src), str(out), "full", "--max-mib", str(15 / 1024)]) == 0
+    tars = sorted(out.glob("full_*.tar"))
+    # greedy in name order: a+b (14), c+d (9), e alone (over the limit on its own)
+    assert [t.name for t in tars] == ["full_a.tar", "full_b.tar", "full_c.tar"]
+    members = {}
+    for t in tars:
+        with tarfile.open(t) as tar:
+            names = tar.getnames()
+            members[t.name] = names
+            tar.extractall(tmp_path / "back", filter="data")
+    assert members == {"full_a.tar": ["a.pt", "b.pt"], "full_b.tar": ["c.pt", "d.pt"], "full_c.tar": ["e.pt"]}
+    for name in sizes:
+        assert (tmp_path / "back" / name).read_bytes() == (src / name).read_bytes()
+
+
+def test_pack_of_an_empty_folder_writes_nothing(tmp_path):
+    assert _pack().main([str(tmp_path), str(tmp_path), "checkpoints"]) == 0
+    assert not list(tmp_path.glob("*.tar"))
+
+
+def _failure_modes():
+    spec = importlib.util.spec_from_file_location("failure_modes", ROOT / "tools" / "failure_modes.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_failure_outcomes_on_constructed_ends():
+    import torch
+
+    fm = _failure_modes()
+    fb = (0.10, 0.10, 0.20, 0.20)
+    #                 success fell  reached  final |dx|, |dy|, |dyaw|, |dpitch|
+    cases = [(True, False, True, [0.01, 0.01, 0.0, 0.0], "success"),
+             (False, True, True, [0.50, 0.0, 0.0, 0.0], "fell"),
+             (False, False, True, [0.20, 0.0, 0.0, 0.0], "reached"),
+             (False, False, False, [0.06, 0.05, 0.15, 0.0], "near"),   # beyond success, within failure
+             (False, False, False, [0.0, 0.0, 0.0, 0.20], "far")]      # at a failure bound counts as beyond
+    succ, fell, reached, err, want = zip(*cases)
+    got = fm.classify(torch.tensor(succ), torch.tensor(fell), torch.tensor(reached), torch.tensor(err), fb)
+    assert [fm.OUTCOMES[i] for i in got.tolist()] == list(want)
+    rec = {"outcome": got, "final_err": torch.tensor(err), "in_view": torch.tensor([10.0, 5, 0, 10, 10]),
+           "steps": torch.full((5,), 10.0), "min_e_pos": torch.tensor([0.01, 0.2, 0.02, 0.3, 0.4])}
+    summary = fm.summarize_outcomes(rec, torch.tensor([0, 0, 1, 1, 1]), ["a", "b"], (0.05, 0.03, 0.10, 0.15))
+    assert summary["a"]["success"] == 50.0 and summary["a"]["fell"] == 50.0 and summary["a"]["in_view"] == 75.0
+    b = summary["b"]
+    assert (b["reached"], b["near"], b["far"]) == pytest.approx((100 / 3, 100 / 3, 100 / 3))
+    # timed-out trials of b: dx beyond 0.05 in two of three, dy beyond 0.03 in one, dpitch in one
+    assert b["timed_out_beyond"] == pytest.approx({"dx": 200 / 3, "dy": 100 / 3, "dyaw": 100 / 3, "dpitch": 100 / 3})
+    assert b["median_min_e_pos"] == pytest.approx(0.3)
+
+
+@pytest.mark.needs_go2
+def test_failure_outcomes_agree_with_table1_trials():
+    # the shipped policy on this CPU, 2 objects x 6 trials, the same seed: the worlds that
+    # tools/failure_modes.py counts as successes are those evaluate.py's run_trials counts
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from siglona.config import from_dict
+    from siglona.evaluation import EvalConfig, resolve_checkpoint, run_trials, trial_env, trial_layout
+
+    fm = _failure_modes()
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("evaluate", ["device=cpu", "eval.runs=1", "eval.trials=6", "eval.objects=[apple,box]"])
+    ecfg = from_dict(EvalConfig, cfg.eval, "eval")
+    per_world = trial_layout(2, 6)
+    env, policy, _, _ = trial_env(resolve_checkpoint("default"), cfg, ecfg, "cpu", 12)
+    env.set_seed(0)
+    rec = fm.trial_outcomes(env, policy, per_world)
+    env.set_seed(0)
+    success = run_trials(env, policy, per_world, env.base_env.max_steps)
+    assert rec["finished"].all()
+    assert torch.equal(rec["outcome"] == 0, success)
+    assert success.any()  # the shipped policy succeeds in most of these
+    assert (rec["steps"] > 0).all() and (rec["in_view"] <= rec["steps"]).all()

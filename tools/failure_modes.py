@@ -1,0 +1,180 @@
+"""Why table 1's trials fail: each world's first episode, split by how it ended.
+
+    python tools/failure_modes.py [--checkpoint PATH] [--trials 100] [--json out.json] [OVERRIDE ...]
+
+One run of ``--trials`` trials per object in the evaluation env of ``evaluate.py`` (same config,
+same overrides, e.g. ``device=cpu perception=kf5hz eval.objects=[apple,sugar]``). Outcomes:
+
+* ``success``: the success bounds held for 1 s;
+* ``fell``: the Go2 fell (a terminal state);
+* ``reached``: timed out after being inside the success bounds at some step, without holding them;
+* ``near``: timed out, never inside the success bounds, but inside the failure bounds at the end
+  (neither success nor failure by the paper's definitions);
+* ``far``: timed out beyond the failure bounds (a failure).
+
+For the timed-out trials it also counts which error was beyond its success bound at the end
+(|dx| >= 0.05, |dy| >= 0.03 m, |dyaw| >= 0.10, |dpitch| >= 0.15 rad by default; several may be),
+and for all trials the share of steps with the object in view and the closest weighted position
+error reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+OUTCOMES = ("success", "fell", "reached", "near", "far")
+ERRORS = ("dx", "dy", "dyaw", "dpitch")
+
+
+def error_components(err: dict) -> torch.Tensor:
+    """|dx|, |dy|, |dyaw|, |dpitch| as ``[N, 4]`` (the order of the success bounds)."""
+    return torch.stack([err["dp"][:, 0], err["dp"][:, 1], err["dyaw"], err["dpitch"]], -1).abs()
+
+
+def classify(success, fell, reached, final_err, failure_bounds) -> torch.Tensor:
+    """Outcome index (into ``OUTCOMES``) per world from the end of its first episode."""
+    fb = torch.as_tensor(failure_bounds, dtype=final_err.dtype, device=final_err.device)
+    out = torch.where((final_err >= fb).any(-1), 4, 3)
+    out = torch.where(reached, 2, out)
+    out = torch.where(fell, 1, out)
+    return torch.where(success, 0, out)
+
+
+@torch.no_grad()
+def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: bool = True) -> dict:
+    """Run one trial per world and record, per world: outcome, final errors, steps in view and
+    the closest e_pos of its first episode (host syncs once per step: an analysis, not training)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    base = env.base_env
+    base.fixed_objects = objects_per_world.to(base.device)
+    state, in_step = {}, [False]
+    orig_state, orig_after = base._state, base._after_physics_eager
+
+    def spy_state():
+        s = orig_state()
+        if in_step[0]:
+            state.update(s)
+        return s
+
+    def spy_after(*args):
+        in_step[0] = True
+        try:
+            return orig_after(*args)
+        finally:
+            in_step[0] = False
+
+    base._state, base._after_physics_eager = spy_state, spy_after
+    base._compiled_step = None  # the spies see the eager step only
+    n, dev = objects_per_world.shape[0], base.device
+    finished = torch.zeros(n, dtype=torch.bool, device=dev)
+    rec = {"outcome": torch.zeros(n, dtype=torch.long, device=dev),
+           "final_err": torch.zeros(n, 4, device=dev), "in_view": torch.zeros(n, device=dev),
+           "steps": torch.zeros(n, device=dev), "min_e_pos": torch.full((n,), float("inf"), device=dev)}
+    reached = torch.zeros(n, dtype=torch.bool, device=dev)
+    geom = base.cfg.geometry
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    td = env.reset()
+    try:
+        for _ in range(base.max_steps + 1):
+            with set_exploration_type(mode):
+                td = policy(td)
+            step, td = env.step_and_maybe_reset(td)
+            live = ~finished
+            rec["steps"] += live.float()
+            rec["in_view"] += (live & state["visible"]).float()
+            rec["min_e_pos"] = torch.where(live, torch.minimum(rec["min_e_pos"], state["e_pos"]), rec["min_e_pos"])
+            reached |= live & state["success"]
+            done = step["next", "done"].reshape(n) & live
+            outcome = classify(step["next", "success"].reshape(n), step["next", "terminated"].reshape(n),
+                               reached, error_components(state["err"]), geom.failure_bounds)
+            rec["outcome"] = torch.where(done, outcome, rec["outcome"])
+            rec["final_err"] = torch.where(done[:, None], error_components(state["err"]), rec["final_err"])
+            finished |= done
+            if bool(finished.all()):
+                break
+    finally:
+        base._state, base._after_physics_eager = orig_state, orig_after
+    rec["finished"] = finished
+    return rec
+
+
+def summarize_outcomes(rec: dict, objects_per_world: torch.Tensor, names, success_bounds) -> dict:
+    """Per object: % of trials per outcome, % of the timed-out ones per error beyond its success
+    bound, mean share of steps in view, median closest e_pos."""
+    sb = torch.as_tensor(success_bounds, dtype=rec["final_err"].dtype)
+    out = {}
+    for i, name in enumerate(names):
+        m = (objects_per_world == i).cpu()
+        o = rec["outcome"].cpu()[m]
+        timed = o >= 2
+        beyond = rec["final_err"].cpu()[m][timed] >= sb
+        out[name] = {
+            "trials": int(m.sum()),
+            **{k: 100.0 * float((o == j).float().mean()) for j, k in enumerate(OUTCOMES)},
+            "timed_out_beyond": {e: (100.0 * float(beyond[:, j].float().mean()) if len(beyond) else 0.0)
+                                 for j, e in enumerate(ERRORS)},
+            "in_view": 100.0 * float((rec["in_view"].cpu()[m] / rec["steps"].cpu()[m].clamp_min(1)).mean()),
+            "median_min_e_pos": float(rec["min_e_pos"].cpu()[m].median()),
+        }
+    return out
+
+
+def format_outcomes(summary: dict) -> str:
+    head = ("| object | " + " | ".join(OUTCOMES) + " | timed out with " + ", ".join(ERRORS)
+            + " beyond bound | in view | median closest e_pos (m) |")
+    lines = [head, "|" + "---|" * (len(OUTCOMES) + 4)]
+    for name, r in summary.items():
+        beyond = " / ".join(f"{r['timed_out_beyond'][e]:.0f}" for e in ERRORS)
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.0f}" for k in OUTCOMES)
+                     + f" | {beyond} | {r['in_view']:.0f} % | {r['median_min_e_pos']:.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default="default", help="a checkpoint (default: the shipped policy)")
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("overrides", nargs="*", help="evaluate.py config overrides")
+    args = ap.parse_args(argv)
+    from hydra import compose, initialize_config_dir
+
+    from siglona.config import from_dict
+    from siglona.evaluation import (
+        EvalConfig,
+        resolve_checkpoint,
+        trial_env,
+        trial_layout,
+    )
+    from siglona.runner import _resolve_device, apply_matmul_precision
+
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("evaluate", [f"eval.trials={args.trials}", "eval.runs=1", *args.overrides])
+    ecfg = from_dict(EvalConfig, cfg.eval, "eval")
+    ckpt = resolve_checkpoint(args.checkpoint)
+    device = _resolve_device(str(cfg.device))
+    apply_matmul_precision(cfg, device)
+    names = list(ecfg.objects)
+    per_world = trial_layout(len(names), ecfg.trials)
+    env, policy, _, _ = trial_env(ckpt, cfg, ecfg, device, per_world.shape[0])
+    env.set_seed(ecfg.seed)
+    geom = env.base_env.cfg.geometry
+    rec = trial_outcomes(env, policy, per_world, ecfg.deterministic)
+    summary = summarize_outcomes(rec, per_world, names, geom.success_bounds)
+    print(f"\noutcomes of {ecfg.trials} trials per object (% of trials), {ckpt}, perception="
+          f"{cfg.perception.mode}, device {device}\n")
+    print(format_outcomes(summary))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"checkpoint": str(ckpt), "perception": cfg.perception.mode,
+                                               "trials": ecfg.trials, "objects": summary}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
