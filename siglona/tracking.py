@@ -6,6 +6,9 @@ Each episode holds one random command [v_x, v_y, w_z, pitch] (zero with probabil
 observation noise as in training, no pushes). It reports the steady-state RMS tracking error
 (after ``--settle`` seconds) per command, the falls per episode, and the same measures for a
 few episodes in MuJoCo's C engine (sim-to-sim: same model, same controller, ``mujoco.mj_step``).
+For the episodes told to stand still (zero velocities) it also reports how far the base drifts
+after the settling time: the mean of |displacement in x, y| / time and of |yaw change| / time
+(``--zero-prob 1`` makes every episode one of those).
 """
 
 from __future__ import annotations
@@ -31,10 +34,14 @@ def _summary(err_sq: np.ndarray, falls: np.ndarray) -> dict:
 
 
 @torch.no_grad()
-def warp_tracking(controller, episodes: int, seconds: float, settle: float, device: str, seed: int = 0):
+def warp_tracking(controller, episodes: int, seconds: float, settle: float, device: str, seed: int = 0,
+                  zero_prob: float = 0.1):
     """Tracking errors on MuJoCo Warp, one episode per world."""
-    cfg = LocomotionConfig(num_envs=episodes, device=device, episode_s=seconds + 1.0,
-                           push_interval_s=1e9, commands=CommandConfig(resample_s=(1e6, 1e6)),
+    from .envs.rotations import euler_zyx
+    from .envs.task import wrap
+
+    cfg = LocomotionConfig(num_envs=episodes, device=device, episode_s=seconds + 1.0, push_interval_s=1e9,
+                           commands=CommandConfig(resample_s=(1e6, 1e6), zero_prob=zero_prob),
                            proprio=ProprioConfig(**controller.meta.get("proprio", {})))
     env = LocomotionEnv(cfg, seed=seed)
     td = env.reset()
@@ -51,13 +58,27 @@ def warp_tracking(controller, episodes: int, seconds: float, settle: float, devi
         v, wz = r.heading_velocity()
         meas = torch.stack([v[:, 0], v[:, 1], wz, r.base_pitch()], -1)
         alive &= ~td["terminated"].squeeze(-1)
+        if t == start:
+            p0, yaw0 = r.base_pos[:, :2].clone(), euler_zyx(r.base_quat)[0]
+            yaw_turned = torch.zeros_like(yaw0)
+        if t > start:  # yaw unwrapped step by step
+            yaw = euler_zyx(r.base_quat)[0]
+            yaw_turned += wrap(yaw - yaw0)
+            yaw0 = yaw
         if t >= start:
             w = alive.float()
             sq += w.unsqueeze(-1) * (meas - cmd).square()
             count += w
     err = (sq / count.clamp_min(1).unsqueeze(-1)).cpu().numpy()
     err[(count == 0).cpu().numpy()] = np.nan
-    return _summary(err, (~alive).float().cpu().numpy())
+    out = _summary(err, (~alive).float().cpu().numpy())
+    still = alive & (cmd[:, :3] == 0).all(-1)  # told to stand still (the pitch may be commanded)
+    held = max(steps - 1 - start, 1) * env.dt
+    if start < steps and bool(still.any()):
+        drift = (r.base_pos[:, :2] - p0).norm(dim=-1) / held
+        out.update(still_episodes=int(still.sum()), still_drift_m_per_s=float(drift[still].mean()),
+                   still_yaw_drift_rad_per_s=float((yaw_turned.abs() / held)[still].mean()))
+    return out
 
 
 def _quat_rotate_inv(q, v):
@@ -126,12 +147,13 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--settle", type=float, default=2.0)
     ap.add_argument("--c-episodes", type=int, default=10, help="episodes in MuJoCo C (sim-to-sim)")
+    ap.add_argument("--zero-prob", type=float, default=0.1, help="share of stand-still episodes")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     ctrl = load_controller(args.controller, device=args.device)
     out = {"device": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
            "controller": ctrl.meta.get("path"), "commit": ctrl.meta.get("commit")}
-    out["warp"] = warp_tracking(ctrl, args.episodes, args.seconds, args.settle, args.device)
+    out["warp"] = warp_tracking(ctrl, args.episodes, args.seconds, args.settle, args.device, zero_prob=args.zero_prob)
     if args.c_episodes > 0:
         out["mujoco_c"] = mujoco_c_tracking(ctrl.to("cpu"), args.c_episodes, args.seconds, args.settle)
     print(json.dumps(out, indent=2))
