@@ -41,6 +41,7 @@ class NoiseConfig:
     max_delay_s: float = 0.05
     drop_prob: float = 0.05
     refresh_steps: tuple[int, int] = (1, 2)
+    compile: bool = False  # SigmaPointNoise(compile=): its step through torch.compile (opt-in, not yet timed on a GPU)
 
 
 @dataclass
@@ -48,6 +49,7 @@ class BlindSpotConfig:
     enabled: bool = True
     sigma: float = 0.01
     d_max: float = 0.10
+    compile: bool = False  # BlindSpotDrift(compile=): its step through torch.compile (opt-in, not yet timed on a GPU)
 
 
 @dataclass
@@ -95,10 +97,11 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
                                   max_delay_s=nc.max_delay_s, dt=dt, drop_prob=nc.drop_prob,
-                                  refresh_steps=tuple(nc.refresh_steps), seed=seed + 1))
+                                  refresh_steps=tuple(nc.refresh_steps), seed=seed + 1, compile=bool(nc.compile)))
     if pcfg.mode == "sim50":
         bc = pcfg.blind_spot
-        ts.append(BlindSpotDrift(sigma=bc.sigma, d_max=bc.d_max, enabled=bc.enabled, seed=seed + 2))
+        ts.append(BlindSpotDrift(sigma=bc.sigma, d_max=bc.d_max, enabled=bc.enabled, seed=seed + 2,
+                                 compile=bool(bc.compile)))
     else:
         mc = pcfg.measurement
         ts.append(LowRateMeasurement(period=mc.period, latency=mc.latency, hold=pcfg.mode == "raw5hz",

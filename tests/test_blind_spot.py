@@ -126,6 +126,19 @@ def test_drift_is_one_bounded_vector_per_env_and_resets_on_recovery():
                 assert np.abs(d[b]).max() > 0.0
 
 
+def test_compiled_step_equals_eager():
+    # compile=True: blind_spot_step through torch.compile gives the eager outputs (same draws)
+    steps, B, T, pts = measured_sequence(2)
+    for enabled in (True, False):
+        eager = run_sequence(BlindSpotDrift(sigma=0.04, d_max=0.05, seed=3, enabled=enabled), pts, VALID, T)
+        tf = BlindSpotDrift(sigma=0.04, d_max=0.05, seed=3, enabled=enabled, compile=True)
+        assert tf.compiled
+        compiled = run_sequence(tf, pts, VALID, T)
+        for s in range(steps):
+            torch.testing.assert_close(compiled[s]["sigma_points"], eager[s]["sigma_points"], rtol=1e-5, atol=1e-6)
+    assert not BlindSpotDrift().compiled
+
+
 def test_drift_statistics_and_fresh_start_after_recovery():
     E = 20000
     t = BlindSpotDrift(sigma=0.01, d_max=0.10, seed=0)

@@ -168,6 +168,25 @@ def test_noise_per_episode_is_constant_and_redrawn_at_reset():
     assert not torch.allclose(outs[0][0], outs[1][0])
 
 
+@pytest.mark.parametrize("noise_per", ["frame", "episode"])
+def test_compiled_step_equals_eager(noise_per):
+    # compile=True: sigma_noise_step through torch.compile gives the eager outputs (same draws),
+    # with delay, refresh intervals, drops and invalid frames all active
+    E, steps = 6, 12
+    g = torch.Generator().manual_seed(21)
+    frames = [sigma_like(E, g) for _ in range(steps)]
+    valids = [torch.rand(E, generator=g) > 0.3 for _ in range(steps)]
+    kw = dict(noise_per=noise_per, max_delay_s=0.05, refresh_steps=(1, 3), drop_prob=0.2, seed=4)
+    eager = run(SigmaPointNoise(**kw), frames, valids)
+    tf = SigmaPointNoise(**kw, compile=True)
+    assert tf.compiled and not SigmaPointNoise().compiled
+    compiled = run(tf, frames, valids)
+    assert any(not torch.equal(e[0], frames[s]) for s, e in enumerate(eager))  # the noise is on
+    for (cp, cv), (ep, ev) in zip(compiled, eager):
+        torch.testing.assert_close(cp, ep, rtol=1e-5, atol=1e-6)
+        assert torch.equal(cv, ev)
+
+
 def test_invalid_frames_are_not_noised():
     pts = torch.zeros(6, 7, 3)
     valid = torch.zeros(6, dtype=torch.bool)

@@ -159,6 +159,14 @@ def test_sigma_compile_default_follows_the_device():
     assert [t for t in perception_transforms(forced, cam, 0.02, device="cpu")][0].compiled is True
     with pytest.raises(ValueError, match="perception.sigma.compile"):
         SigmaConfig(compile="on")
+    # perception.noise.compile / blind_spot.compile: opt-in on any device
+    from siglona.pipeline import BlindSpotConfig, NoiseConfig
+    from siglona.transforms import BlindSpotDrift, SigmaPointNoise
+
+    for on in (False, True):
+        pc = PerceptionConfig(noise=NoiseConfig(compile=on), blind_spot=BlindSpotConfig(compile=on))
+        ts = perception_transforms(pc, cam, 0.02, device="cuda")
+        assert [t.compiled for t in ts if isinstance(t, (SigmaPointNoise, BlindSpotDrift))] == [on, on]
 
 
 @pytest.mark.parametrize("success_end", ["truncate", "terminate"])

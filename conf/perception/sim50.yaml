@@ -12,10 +12,12 @@ noise:
   max_delay_s: 0.05
   drop_prob: 0.05
   refresh_steps: [1, 2]
+  compile: false   # torch.compile the noise step (opt-in, not yet timed on a GPU)
 blind_spot:
   enabled: true
   sigma: 0.01
   d_max: 0.10
+  compile: false   # torch.compile the blind-spot step (opt-in, not yet timed on a GPU)
 measurement:
   period: 10
   latency: 10

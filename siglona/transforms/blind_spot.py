@@ -12,7 +12,25 @@ from torchrl.data import Categorical, Composite
 from siglona.transforms._geometry import relative_pose, transform_points
 from siglona.transforms._stateful import PerceptionTransform
 
-__all__ = ["BlindSpotDrift"]
+__all__ = ["BlindSpotDrift", "blind_spot_step"]
+
+
+def blind_spot_step(pts, valid, T, memory, drift, seen, prev_T, noise, sigma: float, d_max: float):
+    """One step of the blind-spot memory on tensors only (``BlindSpotDrift(compile=True)`` compiles
+    it): returns ``(out, memory, drift, seen, prev_T)``. ``noise`` is the step's ``N(0, I)`` draw
+    ``[*B, 3]``, or ``None`` for no drift."""
+    carried = transform_points(relative_pose(T, prev_T), memory)
+    if noise is not None:
+        drift = (drift + sigma * noise).clamp(-d_max, d_max)
+    else:
+        drift = torch.zeros_like(drift)
+    v = valid[..., None, None]
+    now_seen = seen | valid
+    drift = torch.where(valid[..., None], torch.zeros_like(drift), drift)
+    memory = torch.where(v, pts, torch.where(seen[..., None, None], carried, torch.zeros_like(carried)))
+    out = torch.where(v, pts, torch.where(now_seen[..., None, None], memory + drift.unsqueeze(-2),
+                                          torch.zeros_like(pts)))
+    return out, memory, drift, now_seen, T.clone()
 
 
 class BlindSpotDrift(PerceptionTransform):
@@ -51,6 +69,9 @@ class BlindSpotDrift(PerceptionTransform):
         d_max: elementwise bound of the drift, metres (default 0.10).
         enabled: add the drift (True) or only carry the points (False).
         seed, reset_key: see :class:`SigmaPointTransform`.
+        compile: run the step (:func:`blind_spot_step`) through ``torch.compile``: its ~60 small
+            ops become a few fused kernels. The drift's random draw stays eager (a compiled
+            function cannot take the transform's generator).
 
     Examples:
         >>> import torch
@@ -80,6 +101,7 @@ class BlindSpotDrift(PerceptionTransform):
         enabled: bool = True,
         seed: int = 0,
         reset_key: NestedKey | None = None,
+        compile: bool = False,
     ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(in_keys) != 3 or len(out_keys) != 1:
@@ -94,6 +116,16 @@ class BlindSpotDrift(PerceptionTransform):
         self.drift: torch.Tensor | None = None  # [*B, 3]
         self.seen: torch.Tensor | None = None  # [*B] bool
         self.prev_T: torch.Tensor | None = None  # [*B, 4, 4]
+        self.compiled = compile
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the step goes through ``torch.compile`` (settable)."""
+        return self._step_fn is not blind_spot_step
+
+    @compiled.setter
+    def compiled(self, on: bool):
+        self._step_fn = torch.compile(blind_spot_step, dynamic=False) if on else blind_spot_step
 
     def _read(self, td):
         pts = self._get_input(td, self.in_keys[0])
@@ -121,24 +153,11 @@ class BlindSpotDrift(PerceptionTransform):
             self.memory, self.drift, self.seen, self.prev_T = self._fresh(pts, valid, T)
             self._mark_state(batch, device)
             return self._write(next_tensordict, self.memory.clone(), valid)
-        rel = relative_pose(T, self.prev_T)
-        carried = transform_points(rel, self.memory)
+        noise = None
         if self.enabled:
-            noise = torch.randn(
-                batch + (3,), generator=self.generator(device), device=device, dtype=pts.dtype
-            )
-            drift = (self.drift + self.sigma * noise).clamp(-self.d_max, self.d_max)
-        else:
-            drift = torch.zeros_like(self.drift)
-        v = valid[..., None, None]
-        seen = self.seen | valid
-        self.drift = torch.where(valid[..., None], torch.zeros_like(drift), drift)
-        self.memory = torch.where(v, pts, torch.where(self.seen[..., None, None], carried, torch.zeros_like(carried)))
-        self.seen = seen
-        self.prev_T = T.clone()
-        out = torch.where(
-            v, pts, torch.where(seen[..., None, None], self.memory + self.drift.unsqueeze(-2), torch.zeros_like(pts))
-        )
+            noise = torch.randn(batch + (3,), generator=self.generator(device), device=device, dtype=pts.dtype)
+        out, self.memory, self.drift, self.seen, self.prev_T = self._step_fn(
+            pts, valid, T, self.memory, self.drift, self.seen, self.prev_T, noise, self.sigma, self.d_max)
         return self._write(next_tensordict, out, valid)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

@@ -13,7 +13,42 @@ from torchrl.data import Bounded, Categorical, Composite
 from siglona.transforms._geometry import axis_angle_to_matrix
 from siglona.transforms._stateful import PerceptionTransform
 
-__all__ = ["SigmaPointNoise", "LowRateMeasurement"]
+__all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_step"]
+
+
+def sigma_noise_step(pts, valid, ring, ring_valid, head: int, since_reset, delay_steps, countdown,
+                     held, held_valid, scale, rotvec, rot, interval, keep):
+    """One step of :class:`SigmaPointNoise` after its random draws, on tensors only
+    (``SigmaPointNoise(compile=True)`` compiles it). Writes the noisy frame into ``ring`` /
+    ``ring_valid`` at ``head`` (in place) and returns ``(since_reset, countdown, held,
+    held_valid)``. ``scale`` ``[*B]`` and the rotation (``rotvec`` ``[*B, 3]`` of this frame, or
+    else ``rot`` ``[*B, 3, 3]`` of the episode) are the shape noise, ``scale=None`` for none;
+    ``interval`` the next refresh interval per env, ``keep`` the frames not dropped (or None)."""
+    if scale is not None:
+        R = axis_angle_to_matrix(rotvec) if rotvec is not None else rot
+        c = pts.mean(-2, keepdim=True)
+        noisy = torch.where(valid[..., None, None], c + ((pts - c) * scale[..., None, None]) @ R.transpose(-1, -2), pts)
+    else:
+        noisy = pts
+    L = ring.shape[0]
+    ring[head] = noisy
+    ring_valid[head] = valid
+    since_reset = since_reset + 1
+    if L > 1:
+        off = torch.minimum(delay_steps, since_reset)
+        slot = torch.remainder(head - off, L)
+        idx = slot.reshape(1, *slot.shape, 1, 1).expand(1, *ring.shape[1:])
+        delayed = ring.gather(0, idx)[0]
+        delayed_valid = ring_valid.gather(0, slot.unsqueeze(0))[0]
+    else:
+        delayed, delayed_valid = noisy, valid
+    countdown = countdown - 1
+    due = countdown <= 0
+    countdown = torch.where(due, interval, countdown)
+    update = due & keep if keep is not None else due
+    held = torch.where(update[..., None, None], delayed, held)
+    held_valid = torch.where(update, delayed_valid, held_valid)
+    return since_reset, countdown, held, held_valid
 
 
 class SigmaPointNoise(PerceptionTransform):
@@ -74,6 +109,7 @@ class SigmaPointNoise(PerceptionTransform):
         refresh_steps: tuple[int, int] = (1, 2),
         seed: int = 0,
         reset_key: NestedKey | None = None,
+        compile: bool = False,
     ):
         in_keys = list(in_keys)
         out_keys = list(in_keys) if out_keys is None else list(out_keys)
@@ -99,6 +135,18 @@ class SigmaPointNoise(PerceptionTransform):
         self.since_reset = self.countdown = None
         self.ring = self.ring_valid = self.held = self.held_valid = None
         self.episode_scale = self.episode_rot = None
+        self.compiled = compile
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the step after the random draws (:func:`sigma_noise_step`) goes through
+        ``torch.compile`` (settable; the draws stay eager: a compiled function cannot take the
+        transform's generator)."""
+        return self._step_fn is not sigma_noise_step
+
+    @compiled.setter
+    def compiled(self, on: bool):
+        self._step_fn = torch.compile(sigma_noise_step, dynamic=False) if on else sigma_noise_step
 
     # ------------------------------------------------------------------ random draws
     def _draw_noise(self, batch, device, dtype):
@@ -163,30 +211,23 @@ class SigmaPointNoise(PerceptionTransform):
         if not self._state_matches(batch, device):
             self._allocate(pts, valid)
             return self._write(next_tensordict)
-        noisy = self._noisy(pts, valid)
-        L = self.ring_len
-        self._head = (self._head + 1) % L
-        self.ring[self._head] = noisy
-        self.ring_valid[self._head] = valid
-        self.since_reset = self.since_reset + 1
-        if L > 1:
-            off = torch.minimum(self.delay_steps, self.since_reset)
-            slot = torch.remainder(self._head - off, L)
-            idx = slot.reshape(1, *batch, 1, 1).expand(1, *self.ring.shape[1:])
-            delayed = self.ring.gather(0, idx)[0]
-            delayed_valid = self.ring_valid.gather(0, slot.unsqueeze(0))[0]
-        else:
-            delayed, delayed_valid = noisy, valid
-        self.countdown = self.countdown - 1
-        due = self.countdown <= 0
-        self.countdown = torch.where(due, self._draw_interval(batch, device), self.countdown)
+        # the draws, in the order of the eager definition: shape noise, refresh interval, drop
+        scale = rotvec = None
+        if self.scale_std != 0.0 or self.rot_std != 0.0:
+            if self.noise_per == "frame":
+                g = self.generator(device)
+                scale = 1.0 + self.scale_std * torch.randn(batch, generator=g, device=device, dtype=pts.dtype)
+                rotvec = self.rot_std * torch.randn(batch + (3,), generator=g, device=device, dtype=pts.dtype)
+            else:
+                scale = self.episode_scale
+        interval = self._draw_interval(batch, device)
+        keep = None
         if self.drop_prob > 0.0:
             keep = torch.rand(batch, generator=self.generator(device), device=device) >= self.drop_prob
-            update = due & keep
-        else:
-            update = due
-        self.held = torch.where(update[..., None, None], delayed, self.held)
-        self.held_valid = torch.where(update, delayed_valid, self.held_valid)
+        self._head = (self._head + 1) % self.ring_len
+        self.since_reset, self.countdown, self.held, self.held_valid = self._step_fn(
+            pts, valid, self.ring, self.ring_valid, self._head, self.since_reset, self.delay_steps,
+            self.countdown, self.held, self.held_valid, scale, rotvec, self.episode_rot, interval, keep)
         return self._write(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
