@@ -16,11 +16,11 @@ from siglona.transforms._stateful import PerceptionTransform
 __all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_step"]
 
 
-def sigma_noise_step(pts, valid, ring, ring_valid, head: int, since_reset, delay_steps, countdown,
+def sigma_noise_step(pts, valid, ring, ring_valid, head, since_reset, delay_steps, countdown,
                      held, held_valid, scale, rotvec, rot, interval, keep):
     """One step of :class:`SigmaPointNoise` after its random draws, on tensors only
     (``SigmaPointNoise(compile=True)`` compiles it). Writes the noisy frame into ``ring`` /
-    ``ring_valid`` at ``head`` (in place) and returns ``(since_reset, countdown, held,
+    ``ring_valid`` at ``head`` (an int or a 0-d long tensor; in place) and returns ``(since_reset, countdown, held,
     held_valid)``. ``scale`` ``[*B]`` and the rotation (``rotvec`` ``[*B, 3]`` of this frame, or
     else ``rot`` ``[*B, 3, 3]`` of the episode) are the shape noise, ``scale=None`` for none;
     ``interval`` the next refresh interval per env, ``keep`` the frames not dropped (or None)."""
@@ -189,6 +189,7 @@ class SigmaPointNoise(PerceptionTransform):
     def _allocate(self, pts, valid):
         batch, device = pts.shape[:-2], pts.device
         self._head = 0
+        self._head_t = torch.zeros((), dtype=torch.long, device=device)
         self.episode_scale, self.episode_rot = self._draw_noise(batch, device, pts.dtype)
         self.delay_steps = self._draw_delay(batch, device)
         self.countdown = self._draw_interval(batch, device)
@@ -224,9 +225,11 @@ class SigmaPointNoise(PerceptionTransform):
         keep = None
         if self.drop_prob > 0.0:
             keep = torch.rand(batch, generator=self.generator(device), device=device) >= self.drop_prob
-        self._head = (self._head + 1) % self.ring_len
+        self._head = (self._head + 1) % self.ring_len  # for the eager reset path
+        # the same head as a device tensor for the step: a Python int would be compiled once per value
+        self._head_t = torch.remainder(self._head_t + 1, self.ring_len)
         self.since_reset, self.countdown, self.held, self.held_valid = self._step_fn(
-            pts, valid, self.ring, self.ring_valid, self._head, self.since_reset, self.delay_steps,
+            pts, valid, self.ring, self.ring_valid, self._head_t, self.since_reset, self.delay_steps,
             self.countdown, self.held, self.held_valid, scale, rotvec, self.episode_rot, interval, keep)
         return self._write(next_tensordict)
 

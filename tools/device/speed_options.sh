@@ -1,0 +1,40 @@
+# The opt-in speed options against the defaults, at NWORLD (default 8192) worlds, one bench process
+# per option set, within LIMIT s. Back in $OUT: options.json (every set's rows, written after each
+# set) and options.txt (the table: env-steps/s and the ratio to the defaults of the same call).
+source "$(dirname "$0")/common.sh"
+LIMIT=${LIMIT:-500}
+NWORLD=${NWORLD:-8192}
+ROWS=${ROWS:-physics siglona_tf siglona_collect_compile siglona_ppo_compile}
+SETS=${SETS:-"defaults|perception.noise.compile=true perception.blind_spot.compile=true|algo.amp=bf16|algo.cudagraph_policy=true|task.compile_mode=reduce-overhead"}
+IFS='|' read -ra sets <<< "$SETS"
+mkdir -p /tmp/options
+for i in "${!sets[@]}"; do
+  s=${sets[$i]}
+  left=$(( LIMIT - $(el) - 10 ))
+  [ $left -gt 30 ] || { echo "== no time left for: $s" >> $L; break; }
+  over=""; [ "$s" = defaults ] || over="--set $s"
+  timeout $left python -m siglona.bench --nworld $NWORLD --rows $ROWS --steps ${STEPS:-30} --iterations ${ITERS:-3} \
+    $over --json /tmp/options/$i.json 2>&1 | filt > /tmp/options/$i.txt
+  echo "== set $i ($s) exit $? at $(el)s" >> $L
+  python - "$OUT" "$NWORLD" "${sets[@]:0:$((i + 1))}" <<'PY' >> $L 2>&1
+import json, sys
+from pathlib import Path
+out, n, sets = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
+res = {}
+for i, s in enumerate(sets):
+    p = Path(f"/tmp/options/{i}.json")
+    res[s] = json.loads(p.read_text())["results"].get(n, {}) if p.is_file() else {}
+(out / "options.json").write_text(json.dumps(res, indent=2))
+base = res.get("defaults", {})
+rows = [k for k in base if not k.endswith("_gb") and isinstance(base[k], float)]
+lines = [f"{n} worlds, env-steps/s (ratio to the defaults of this call)", "| options | " + " | ".join(rows) + " |",
+         "|---|" + "---|" * len(rows)]
+for s, r in res.items():
+    cells = [f"{r[k]:.3g} ({r[k] / base[k]:.2f}x)" if k in r and base.get(k) else "-" for k in rows]
+    lines.append(f"| {s} | " + " | ".join(cells) + " |")
+(out / "options.txt").write_text("\n".join(lines) + "\n")
+print(lines[-1])
+PY
+done
+cat $OUT/options.txt >> $L 2>/dev/null
+tail -c 11000 $L
