@@ -20,7 +20,7 @@ def sigma_noise_step(pts, valid, ring, ring_valid, head, since_reset, delay_step
                      held, held_valid, scale, rotvec, rot, interval, keep):
     """One step of :class:`SigmaPointNoise` after its random draws, on tensors only
     (``SigmaPointNoise(compile=True)`` compiles it). Writes the noisy frame into ``ring`` /
-    ``ring_valid`` at ``head`` (an int or a 0-d long tensor; in place) and returns ``(since_reset, countdown, held,
+    ``ring_valid`` at ``head`` (a 0-d long tensor on their device; in place) and returns ``(since_reset, countdown, held,
     held_valid)``. ``scale`` ``[*B]`` and the rotation (``rotvec`` ``[*B, 3]`` of this frame, or
     else ``rot`` ``[*B, 3, 3]`` of the episode) are the shape noise, ``scale=None`` for none;
     ``interval`` the next refresh interval per env, ``keep`` the frames not dropped (or None)."""
@@ -31,8 +31,9 @@ def sigma_noise_step(pts, valid, ring, ring_valid, head, since_reset, delay_step
     else:
         noisy = pts
     L = ring.shape[0]
-    ring[head] = noisy
-    ring_valid[head] = valid
+    h = head.reshape(1)  # index_copy_: ring[head] = ... with a tensor index would read it on the host
+    ring.index_copy_(0, h, noisy.unsqueeze(0))
+    ring_valid.index_copy_(0, h, valid.unsqueeze(0))
     since_reset = since_reset + 1
     if L > 1:
         off = torch.minimum(delay_steps, since_reset)

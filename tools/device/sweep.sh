@@ -8,7 +8,8 @@
 # comma-separated in /tmp/sweep/equal.txt for the next call on the same machine:
 # CKPT=$(cat /tmp/sweep/equal.txt) MODES=sim50 bash tools/device/evaluate.sh
 # SWEEP_ARGS: overrides for every run (device=cpu to try it here); SEED: the runs' seed. On a machine of
-# several GPUs the runs take them in turn (NGPU, default: all the machine has).
+# several GPUs the runs take them in turn (NGPU, default: all the machine has). CUDA_TESTS=1 (default)
+# runs the CUDA-only transform tests beside the training, into log.txt.
 # Continuing a sweep: RESUME_FROM=<dir> resumes each run from <dir>/<experiment>.pt where that
 # exists (full checkpoints: optimiser, curriculum). Every call leaves the full checkpoints of the
 # equal-budget iteration in /tmp/sweep_resume (RESUME_FROM=/tmp/sweep_resume for the next call on the
@@ -49,6 +50,10 @@ for e in $EXPS; do
     $res ${SWEEP_ARGS:-} 2>&1 | filt > /tmp/sweep/$e.txt &
   pids="$pids $!"
 done
+# beside the training: the CUDA-only tests of the transforms (no host syncs, CUDA equals CPU)
+[ "${CUDA_TESTS:-1}" = 1 ] && { timeout 120 python -m pytest -q -p no:warnings -k cuda tests/test_sigma_points.py \
+  tests/test_blind_spot.py tests/test_kalman.py tests/test_history.py tests/test_noise.py 2>&1 | tail -4 \
+  | sed 's/^/cuda tests: /' >> $L; } &
 for p in $pids; do wait $p; done
 echo "== training done at $(el)s" >> $L
 rm -rf /tmp/sweep_pack && mkdir -p /tmp/sweep_pack  # only this call's checkpoints
