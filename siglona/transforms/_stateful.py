@@ -30,6 +30,21 @@ class PerceptionTransform(Transform):
         self._state_batch_shape: torch.Size | None = None
         self._state_device: torch.device | None = None
 
+    # ------------------------------------------------------------------ compiled step
+    # the pure tensor function of a subclass's step (a staticmethod), which ``compiled`` sends
+    # through ``torch.compile``; the subclass calls it as ``self._step_fn``
+    _pure_step = None
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the step's pure function goes through ``torch.compile`` (settable)."""
+        return self._step_fn is not type(self)._pure_step
+
+    @compiled.setter
+    def compiled(self, on: bool):
+        fn = type(self)._pure_step
+        self._step_fn = torch.compile(fn, dynamic=False) if on else fn
+
     # ------------------------------------------------------------------ plumbing
     @property
     def reset_key(self):

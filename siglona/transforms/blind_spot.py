@@ -89,6 +89,8 @@ class BlindSpotDrift(PerceptionTransform):
         True
     """
 
+    _pure_step = staticmethod(blind_spot_step)  # what ``compiled`` sends through torch.compile
+
     def __init__(
         self,
         in_keys: Sequence[NestedKey] = ("sigma_points", "sigma_valid", "T_world_cam"),
@@ -118,14 +120,6 @@ class BlindSpotDrift(PerceptionTransform):
         self.prev_T: torch.Tensor | None = None  # [*B, 4, 4]
         self.compiled = compile
 
-    @property
-    def compiled(self) -> bool:
-        """Whether the step goes through ``torch.compile`` (settable)."""
-        return self._step_fn is not blind_spot_step
-
-    @compiled.setter
-    def compiled(self, on: bool):
-        self._step_fn = torch.compile(blind_spot_step, dynamic=False) if on else blind_spot_step
 
     def _read(self, td):
         pts = self._get_input(td, self.in_keys[0])

@@ -96,6 +96,8 @@ class SigmaPointNoise(PerceptionTransform):
         True
     """
 
+    _pure_step = staticmethod(sigma_noise_step)  # what ``compiled`` sends through torch.compile
+
     def __init__(
         self,
         in_keys: Sequence[NestedKey] = ("sigma_points", "sigma_valid"),
@@ -138,16 +140,6 @@ class SigmaPointNoise(PerceptionTransform):
         self.episode_scale = self.episode_rot = None
         self.compiled = compile
 
-    @property
-    def compiled(self) -> bool:
-        """Whether the step after the random draws (:func:`sigma_noise_step`) goes through
-        ``torch.compile`` (settable; the draws stay eager: a compiled function cannot take the
-        transform's generator)."""
-        return self._step_fn is not sigma_noise_step
-
-    @compiled.setter
-    def compiled(self, on: bool):
-        self._step_fn = torch.compile(sigma_noise_step, dynamic=False) if on else sigma_noise_step
 
     # ------------------------------------------------------------------ random draws
     def _draw_noise(self, batch, device, dtype):

@@ -156,6 +156,8 @@ class SigmaPointTransform(PerceptionTransform):
     the two input keys.
     """
 
+    _pure_step = staticmethod(compute_sigma_points)  # what ``compiled`` sends through torch.compile
+
     def __init__(
         self,
         in_keys: Sequence[NestedKey] = ("points_c", "normals_c"),
@@ -184,14 +186,6 @@ class SigmaPointTransform(PerceptionTransform):
         self.near = float(near)
         self.alpha: torch.Tensor | None = None
 
-    @property
-    def compiled(self) -> bool:
-        """Whether the Sigma Points go through ``torch.compile`` (settable)."""
-        return self._sigma_fn is not compute_sigma_points
-
-    @compiled.setter
-    def compiled(self, on: bool):
-        self._sigma_fn = torch.compile(compute_sigma_points, dynamic=False) if on else compute_sigma_points
 
     # ------------------------------------------------------------------ state
     def _sample_alpha(self, batch_shape, device, dtype):
@@ -210,7 +204,7 @@ class SigmaPointTransform(PerceptionTransform):
         points = self._get_input(td, self.in_keys[0])
         normals = self._get_input(td, self.in_keys[1])
         self._ensure_state(points)
-        sigma, valid, _, _ = self._sigma_fn(
+        sigma, valid, _, _ = self._step_fn(
             points, normals, self.alpha, self.intrinsics, self.min_visible, self.near
         )
         td.set(self.out_keys[0], sigma)
