@@ -21,6 +21,10 @@ class ConfigError(ValueError):
     """A config value or key that siglona cannot use."""
 
 
+# the ``mode`` values of torch.compile that a ``*.compile_mode`` key accepts (None: the default)
+TORCH_COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
+
 def to_container(cfg: Any) -> Any:
     """Plain Python containers from an OmegaConf node (resolved), or the value itself."""
     if OmegaConf is not None and isinstance(cfg, (DictConfig, ListConfig)):

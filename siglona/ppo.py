@@ -21,6 +21,8 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from .config import TORCH_COMPILE_MODES
+
 
 @dataclass
 class PPOConfig:
@@ -81,7 +83,7 @@ class PPOConfig:
                              f"{self.gamma}, {self.lmbda}")
         if self.compile not in (None, True, False):
             raise ValueError(f"algo.compile must be true, false or null (on for CUDA), got {self.compile!r}")
-        if self.compile_mode not in (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"):
+        if self.compile_mode not in TORCH_COMPILE_MODES:
             raise ValueError(f"algo.compile_mode must be a torch.compile mode or null, got {self.compile_mode!r}")
         if self.amp not in (None, "bf16"):
             raise ValueError(f"algo.amp must be null or bf16, got {self.amp!r}")

@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
+from ..config import TORCH_COMPILE_MODES
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv
@@ -128,9 +129,8 @@ class LocoManipConfig:
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
         if self.compile not in (None, True, False):
             raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
-        modes = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-        if self.compile_mode not in modes:
-            raise ValueError(f"task.compile_mode must be one of {modes}, got {self.compile_mode!r}")
+        if self.compile_mode not in TORCH_COMPILE_MODES:
+            raise ValueError(f"task.compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
 
 
 PROPRIO_SIZE = 3 + 3 + 3 + 4 + 3  # gravity, lin vel, ang vel, previous action, task one-hot

@@ -120,7 +120,6 @@ class BlindSpotDrift(PerceptionTransform):
         self.prev_T: torch.Tensor | None = None  # [*B, 4, 4]
         self.compiled = compile
 
-
     def _read(self, td):
         pts = self._get_input(td, self.in_keys[0])
         valid = self._get_input(td, self.in_keys[1]).to(torch.bool)

@@ -16,18 +16,23 @@ from siglona.transforms._stateful import PerceptionTransform
 __all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_step"]
 
 
+def shape_noise(pts, valid, scale, R):
+    """Valid point sets scaled by ``scale`` ``[*B]`` and rotated by ``R`` ``[*B, 3, 3]`` about their
+    centroid; invalid ones unchanged."""
+    c = pts.mean(-2, keepdim=True)
+    return torch.where(valid[..., None, None], c + ((pts - c) * scale[..., None, None]) @ R.transpose(-1, -2), pts)
+
+
 def sigma_noise_step(pts, valid, ring, ring_valid, head, since_reset, delay_steps, countdown,
                      held, held_valid, scale, rotvec, rot, interval, keep):
     """One step of :class:`SigmaPointNoise` after its random draws, on tensors only
     (``SigmaPointNoise(compile=True)`` compiles it). Writes the noisy frame into ``ring`` /
-    ``ring_valid`` at ``head`` (a 0-d long tensor on their device; in place) and returns ``(since_reset, countdown, held,
-    held_valid)``. ``scale`` ``[*B]`` and the rotation (``rotvec`` ``[*B, 3]`` of this frame, or
+    ``ring_valid`` at ``head`` (a 0-d long tensor on their device; in place) and returns
+    ``(since_reset, countdown, held, held_valid)``. ``scale`` ``[*B]`` and the rotation (``rotvec`` ``[*B, 3]`` of this frame, or
     else ``rot`` ``[*B, 3, 3]`` of the episode) are the shape noise, ``scale=None`` for none;
     ``interval`` the next refresh interval per env, ``keep`` the frames not dropped (or None)."""
     if scale is not None:
-        R = axis_angle_to_matrix(rotvec) if rotvec is not None else rot
-        c = pts.mean(-2, keepdim=True)
-        noisy = torch.where(valid[..., None, None], c + ((pts - c) * scale[..., None, None]) @ R.transpose(-1, -2), pts)
+        noisy = shape_noise(pts, valid, scale, axis_angle_to_matrix(rotvec) if rotvec is not None else rot)
     else:
         noisy = pts
     L = ring.shape[0]
@@ -133,20 +138,20 @@ class SigmaPointNoise(PerceptionTransform):
         self.refresh_steps = (lo, hi)
         self.max_delay_steps = int(math.floor(self.max_delay_s / self.dt + 0.5))
         self.ring_len = self.max_delay_steps + 1
-        self._head = 0
+        self._head: torch.Tensor | None = None  # 0-d long: the ring slot of the current frame
         self.delay_steps: torch.Tensor | None = None  # [*B] int, per episode
         self.since_reset = self.countdown = None
         self.ring = self.ring_valid = self.held = self.held_valid = None
         self.episode_scale = self.episode_rot = None
         self.compiled = compile
 
-
     # ------------------------------------------------------------------ random draws
     def _draw_noise(self, batch, device, dtype):
+        """Scale factor ``[*B]`` and rotation vector ``[*B, 3]`` of the shape noise."""
         g = self.generator(device)
         scale = 1.0 + self.scale_std * torch.randn(batch, generator=g, device=device, dtype=dtype)
         rotvec = self.rot_std * torch.randn(batch + (3,), generator=g, device=device, dtype=dtype)
-        return scale, axis_angle_to_matrix(rotvec)
+        return scale, rotvec
 
     def _draw_delay(self, batch, device):
         if self.max_delay_s <= 0.0:
@@ -164,14 +169,10 @@ class SigmaPointNoise(PerceptionTransform):
     def _noisy(self, pts, valid):
         if self.scale_std == 0.0 and self.rot_std == 0.0:
             return pts
-        batch = pts.shape[:-2]
         if self.noise_per == "frame":
-            scale, R = self._draw_noise(batch, pts.device, pts.dtype)
-        else:
-            scale, R = self.episode_scale, self.episode_rot
-        c = pts.mean(-2, keepdim=True)
-        out = c + ((pts - c) * scale[..., None, None]) @ R.transpose(-1, -2)
-        return torch.where(valid[..., None, None], out, pts)
+            scale, rotvec = self._draw_noise(pts.shape[:-2], pts.device, pts.dtype)
+            return shape_noise(pts, valid, scale, axis_angle_to_matrix(rotvec))
+        return shape_noise(pts, valid, self.episode_scale, self.episode_rot)
 
     # ------------------------------------------------------------------ state
     def _read(self, td):
@@ -181,9 +182,9 @@ class SigmaPointNoise(PerceptionTransform):
 
     def _allocate(self, pts, valid):
         batch, device = pts.shape[:-2], pts.device
-        self._head = 0
-        self._head_t = torch.zeros((), dtype=torch.long, device=device)
-        self.episode_scale, self.episode_rot = self._draw_noise(batch, device, pts.dtype)
+        self._head = torch.zeros((), dtype=torch.long, device=device)
+        scale, rotvec = self._draw_noise(batch, device, pts.dtype)
+        self.episode_scale, self.episode_rot = scale, axis_angle_to_matrix(rotvec)
         self.delay_steps = self._draw_delay(batch, device)
         self.countdown = self._draw_interval(batch, device)
         self.since_reset = torch.zeros(batch, dtype=torch.long, device=device)
@@ -209,20 +210,17 @@ class SigmaPointNoise(PerceptionTransform):
         scale = rotvec = None
         if self.scale_std != 0.0 or self.rot_std != 0.0:
             if self.noise_per == "frame":
-                g = self.generator(device)
-                scale = 1.0 + self.scale_std * torch.randn(batch, generator=g, device=device, dtype=pts.dtype)
-                rotvec = self.rot_std * torch.randn(batch + (3,), generator=g, device=device, dtype=pts.dtype)
+                scale, rotvec = self._draw_noise(batch, device, pts.dtype)
             else:
                 scale = self.episode_scale
         interval = self._draw_interval(batch, device)
         keep = None
         if self.drop_prob > 0.0:
             keep = torch.rand(batch, generator=self.generator(device), device=device) >= self.drop_prob
-        self._head = (self._head + 1) % self.ring_len  # for the eager reset path
-        # the same head as a device tensor for the step: a Python int would be compiled once per value
-        self._head_t = torch.remainder(self._head_t + 1, self.ring_len)
+        # a device tensor: as a Python int the compiled step would be compiled once per value
+        self._head = torch.remainder(self._head + 1, self.ring_len)
         self.since_reset, self.countdown, self.held, self.held_valid = self._step_fn(
-            pts, valid, self.ring, self.ring_valid, self._head_t, self.since_reset, self.delay_steps,
+            pts, valid, self.ring, self.ring_valid, self._head, self.since_reset, self.delay_steps,
             self.countdown, self.held, self.held_valid, scale, rotvec, self.episode_rot, interval, keep)
         return self._write(next_tensordict)
 
@@ -234,15 +232,16 @@ class SigmaPointNoise(PerceptionTransform):
             return self._write(tensordict_reset)
         m = self._get_reset_mask(tensordict, batch, device)
         m3 = m[..., None, None]
-        scale, R = self._draw_noise(batch, device, pts.dtype)
+        scale, rotvec = self._draw_noise(batch, device, pts.dtype)
         self.episode_scale = torch.where(m, scale, self.episode_scale)
-        self.episode_rot = torch.where(m3, R, self.episode_rot)
+        self.episode_rot = torch.where(m3, axis_angle_to_matrix(rotvec), self.episode_rot)
         self.delay_steps = torch.where(m, self._draw_delay(batch, device), self.delay_steps)
         self.countdown = torch.where(m, self._draw_interval(batch, device), self.countdown)
         self.since_reset = torch.where(m, torch.zeros_like(self.since_reset), self.since_reset)
         noisy = self._noisy(pts, valid)
-        self.ring[self._head] = torch.where(m3, noisy, self.ring[self._head])
-        self.ring_valid[self._head] = torch.where(m, valid, self.ring_valid[self._head])
+        h = self._head.reshape(1)  # the current slot, without reading the head on the host
+        self.ring.index_copy_(0, h, torch.where(m3, noisy, self.ring.index_select(0, h)[0]).unsqueeze(0))
+        self.ring_valid.index_copy_(0, h, torch.where(m, valid, self.ring_valid.index_select(0, h)[0]).unsqueeze(0))
         self.held = torch.where(m3, noisy, self.held)
         self.held_valid = torch.where(m, valid, self.held_valid)
         return self._write(tensordict_reset)
