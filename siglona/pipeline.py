@@ -17,6 +17,7 @@ import torch
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from .config import from_dict, to_container
+from .envs.batched import SyncFreeReset
 
 
 @dataclass
@@ -137,4 +138,20 @@ def make_siglona_env(cfg, device: str, controller=None):
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
     ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device)
-    return TransformedEnv(base, Compose(*ts))
+    env = SyncFreeTransformedEnv(base, Compose(*ts))
+    env.sync_free_reset = sync_free_reset(cfg)
+    return env
+
+
+class SyncFreeTransformedEnv(SyncFreeReset, TransformedEnv):
+    """A ``TransformedEnv`` whose partial resets read nothing on the host when ``sync_free_reset``
+    is set (``env.sync_free_reset``; see ``SyncFreeReset``). siglona's transforms reset only the
+    worlds of the mask."""
+
+
+def sync_free_reset(cfg) -> bool:
+    """``env.sync_free_reset`` of a config (false where a config predates it)."""
+    value = cfg.env.get("sync_free_reset", False)
+    if value not in (True, False):
+        raise ValueError(f"env.sync_free_reset must be true or false, got {value!r}")
+    return bool(value)

@@ -349,6 +349,7 @@ class PPO:
             self.env, self.rollout_policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
             device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
             auto_register_policy_transforms=False,  # siglona appends the policy's primers itself
+            track_traj_ids=False,  # unused here, and counting new trajectories reads done.any() on the host each step
             compile_policy=cfg.compile_policy or None,
             cudagraph_policy=cfg.cudagraph_policy,
         )

@@ -60,8 +60,12 @@ def make_env(cfg, device: str):
     if name == "locomotion":
         from .envs.locomotion import LocomotionConfig, LocomotionEnv
 
+        from .pipeline import sync_free_reset
+
         lcfg = from_dict(LocomotionConfig, {**task, **common}, "task")
-        return LocomotionEnv(lcfg, seed=int(cfg.seed))
+        env = LocomotionEnv(lcfg, seed=int(cfg.seed))
+        env.sync_free_reset = sync_free_reset(cfg)
+        return env
     if name == "siglona":
         from .pipeline import make_siglona_env
 

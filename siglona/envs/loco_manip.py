@@ -344,9 +344,13 @@ class LocoManipEnv(BatchedEnv):
             "visible": self._visible_count(points_c, normals_c) >= MIN_VISIBLE,
         }
 
+    def _task_onehot(self) -> torch.Tensor:
+        # not F.one_hot: its eager range check reads the device on the host every step
+        return (self.task.unsqueeze(-1) == torch.arange(3, device=self.task.device)).float()
+
     def _observe(self, s, noise: torch.Tensor | None = None) -> dict:
         n = self.cfg.num_envs
-        onehot = torch.nn.functional.one_hot(self.task, 3).float()
+        onehot = self._task_onehot()
         clean = torch.cat([s["gravity_b"], s["lin_vel_b"], s["ang_vel_b"], self.last_action, onehot], -1)
         noisy = clean
         nc = self.cfg.obs_noise
@@ -471,7 +475,7 @@ class LocoManipEnv(BatchedEnv):
 
     def _record(self, done, succeeded, failed):
         d = done.float()
-        onehot = torch.nn.functional.one_hot(self.task, 3).float() * d.unsqueeze(-1)
+        onehot = self._task_onehot() * d.unsqueeze(-1)
         self._stats["episodes"] += onehot.sum(0)
         self._stats["success"] += (onehot * succeeded.float().unsqueeze(-1)).sum(0)
         self._stats["failure"] += (onehot * failed.float().unsqueeze(-1)).sum(0)

@@ -5,7 +5,7 @@ source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-500}
 NWORLD=${NWORLD:-8192}
 ROWS=${ROWS:-physics siglona_tf siglona_collect_compile siglona_ppo_compile}
-SETS=${SETS:-"defaults|perception.noise.compile=true perception.blind_spot.compile=true|algo.amp=bf16|algo.cudagraph_policy=true|task.compile_mode=reduce-overhead"}
+SETS=${SETS:-"defaults|perception.noise.compile=true perception.blind_spot.compile=true|env.sync_free_reset=true|algo.amp=bf16|algo.cudagraph_policy=true|task.compile_mode=reduce-overhead"}
 IFS='|' read -ra sets <<< "$SETS"
 mkdir -p /tmp/options
 for i in "${!sets[@]}"; do

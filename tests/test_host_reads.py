@@ -1,0 +1,144 @@
+"""Host reads of the step path, found on the CPU (siglona.hostsync.HostReads), and the partial
+reset that needs none (env.sync_free_reset): the same rollouts as TorchRL's own partial reset."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from siglona.hostsync import HostReads
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def _cfg(extra=(), siglona=True):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=["device=cpu", "env.num_envs=16", "logger.backends=[csv]",
+                                            *(["task.objects.variants=1"] if siglona else []), *extra])
+
+
+def test_host_reads_finds_each_kind_of_read_and_nothing_else():
+    x = torch.arange(6.0)
+    mask = x > 2
+    with HostReads() as reads:
+        torch.where(mask, x, 0.0).sum()
+        x.index_copy(0, torch.tensor([1]), torch.tensor([5.0]))
+        x.masked_fill(mask, 1.0)
+        x[torch.tensor([0, 2])]
+    assert reads.found == []
+    with HostReads() as reads:
+        bool(mask.any())
+        x.sum().item()
+        x[mask]
+        torch.nonzero(mask)
+        x.masked_select(mask)
+        x.unique()
+        x.tolist()
+    ops = [r.op for r in reads.found]
+    assert ops[:2] == ["aten._local_scalar_dense"] * 2
+    assert "boolean mask" in ops[2]
+    assert ops[3:] == ["aten.nonzero", "aten.masked_select", "aten._unique2", "Tensor.tolist"]
+    assert all("test_host_reads.py" in r.where for r in reads.found)  # names the caller's line
+    with pytest.raises(RuntimeError, match="host read"):
+        with HostReads(raise_on_read=True):
+            int(x[0])
+    assert torch.Tensor.tolist is not None and x.tolist()[0] == 0.0  # restored on exit
+
+
+def _rollout(env, steps, seed=3):
+    """``steps`` steps of step_and_maybe_reset under actions of a fixed generator."""
+    gen = torch.Generator().manual_seed(seed)
+    env.set_seed(7)
+    td = env.reset()
+    out = []
+    lo, hi = env.action_spec.space.low, env.action_spec.space.high
+    for _ in range(steps):
+        td.set("action", lo + (hi - lo) * torch.rand(lo.shape, generator=gen))
+        data, td = env.step_and_maybe_reset(td)
+        out.append(data.clone())
+    return torch.stack(out, 1)
+
+
+@pytest.mark.parametrize("mode", ["sim50", "kf5hz"])
+def test_sync_free_reset_gives_torchrl_rollouts_without_host_reads(mode):
+    from siglona.pipeline import make_siglona_env
+
+    # 0.1 s episodes under staggered starts: some world is done at every step, so TorchRL's own
+    # path resets at every step too and both draw the same random numbers
+    extra = ["task.base=ideal", f"perception={mode}", "task.episode_s=0.1", "task.stagger_start=true"]
+    plain, free = (make_siglona_env(_cfg(extra + [f"env.sync_free_reset={on}"]), "cpu") for on in ("false", "true"))
+    assert not plain.sync_free_reset and free.sync_free_reset
+    ref = _rollout(plain, 12)
+    assert ref["next", "done"].any(0).all(), "precondition: a world done at every step"
+    got = _rollout(free, 12)
+    assert set(got.keys(True, True)) == set(ref.keys(True, True))
+    for key in ref.keys(True, True):
+        assert torch.equal(got[key], ref[key]), key
+    # the reads: TorchRL's partial reset reads the device; the sync-free one reads nothing
+    td = free.reset()
+    td.set("action", free.action_spec.zero())
+    with HostReads() as reads:
+        for _ in range(6):
+            _, td = free.step_and_maybe_reset(td)
+    assert reads.found == [], reads.report()
+    td = plain.reset()
+    td.set("action", plain.action_spec.zero())
+    with HostReads() as reads:
+        _, td = plain.step_and_maybe_reset(td)
+    assert any("torchrl" in r.where for r in reads.found)
+
+
+def test_sync_free_reset_without_a_done_world_changes_nothing():
+    from siglona.pipeline import make_siglona_env, sync_free_reset
+
+    env = make_siglona_env(_cfg(["task.base=ideal", "env.sync_free_reset=true", "task.stagger_start=false"]), "cpu")
+    td = env.reset()
+    td.set("action", env.action_spec.zero())
+    data, nxt = env.step_and_maybe_reset(td)
+    assert not data["next", "done"].any()
+    for key in nxt.keys(True, True):
+        if key != "action":
+            assert torch.equal(nxt[key], data["next", key]), key
+    with pytest.raises(ValueError, match="env.sync_free_reset"):
+        sync_free_reset(_cfg(["env.sync_free_reset=on"]))
+
+
+def test_collector_batch_of_the_sync_free_env_reads_nothing():
+    from siglona.config import from_dict, to_container
+    from siglona.modules import build_policy
+    from siglona.pipeline import make_siglona_env
+    from siglona.ppo import PPO, PPOConfig
+
+    cfg = _cfg(["task.base=ideal", "env.sync_free_reset=true", "task.episode_s=0.1", "algo.steps_per_env=4"])
+    env = make_siglona_env(cfg, "cpu")
+    parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+    for t in parts.primers:
+        env.append_transform(t)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ppo = PPO(env, parts, from_dict(PPOConfig, cfg.algo, "algo"), run_dir=tmp, progress=False)
+        batches = iter(ppo.make_collector())
+        next(batches)
+        with HostReads() as reads:
+            batch = next(batches)
+    assert batch["next", "done"].any()  # resets happened inside the batch
+    assert reads.found == [], reads.report()
+
+
+@pytest.mark.needs_go2
+def test_go2_and_locomotion_step_paths_read_nothing():
+    from siglona.runner import make_env
+
+    for task in ("siglona", "locomotion"):
+        env = make_env(_cfg([f"task={task}", "env.num_envs=4", "env.sync_free_reset=true"], task == "siglona"), "cpu")
+        td = env.reset()
+        td.set("action", env.action_spec.zero())
+        _, td = env.step_and_maybe_reset(td)
+        td.set("_reset", torch.tensor([True, False, True, False]).view(4, 1))
+        with HostReads() as reads:
+            for _ in range(3):
+                _, td = env.step_and_maybe_reset(td)
+            env.reset(td.set("_reset", torch.tensor([True, False, True, False]).view(4, 1)))
+        assert reads.found == [], f"{task}: {reads.report()}"
