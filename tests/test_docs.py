@@ -8,12 +8,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ["sigma_points", "blind_spot", "history", "kalman", "noise"]
+MODULES = ["transforms.sigma_points", "transforms.blind_spot", "transforms.history", "transforms.kalman",
+           "transforms.noise", "hostsync"]
 
 
 @pytest.mark.parametrize("name", MODULES)
 def test_transform_docstring_examples(name):
-    mod = importlib.import_module(f"siglona.transforms.{name}")
+    mod = importlib.import_module(f"siglona.{name}")
     result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0, f"{name} has no examples"
     assert result.failed == 0
