@@ -1,6 +1,6 @@
 # Batched MuJoCo Warp simulation.
 num_envs: 4096
-sync_free_reset: false  # partial resets without host reads: reset every step, merged by torch.where (opt-in, not yet timed on a GPU)
+sync_free_reset: false  # partial resets without host reads: reset every step, merged by torch.where (opt-in: no gain on an H100, 0.89x collection at 8192 worlds)
 sim:
   decimation: 4      # 0.005 s x 4 -> 50 Hz control
   nconmax: 16        # contacts per world
