@@ -16,6 +16,8 @@ a step path free of them::
     ['aten._local_scalar_dense']
 
 Each entry of ``found`` names the op and the innermost frames of the Python code that ran it.
+On the CPU every tensor is on the host, so reads of tensors that stay on the host in a CUDA run
+too (``torch.optim.Adam``'s step counts, say) are listed as well; read the frames.
 """
 
 from __future__ import annotations
