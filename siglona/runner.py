@@ -59,7 +59,6 @@ def make_env(cfg, device: str):
     }
     if name == "locomotion":
         from .envs.locomotion import LocomotionConfig, LocomotionEnv
-
         from .pipeline import sync_free_reset
 
         lcfg = from_dict(LocomotionConfig, {**task, **common}, "task")

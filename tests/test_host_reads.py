@@ -21,6 +21,7 @@ def _cfg(extra=(), siglona=True):
 def test_host_reads_finds_each_kind_of_read_and_nothing_else():
     x = torch.arange(6.0)
     mask = x > 2
+    tolist, numpy = torch.Tensor.tolist, torch.Tensor.numpy
     with HostReads() as reads:
         torch.where(mask, x, 0.0).sum()
         x.index_copy(0, torch.tensor([1]), torch.tensor([5.0]))
@@ -43,7 +44,7 @@ def test_host_reads_finds_each_kind_of_read_and_nothing_else():
     with pytest.raises(RuntimeError, match="host read"):
         with HostReads(raise_on_read=True):
             int(x[0])
-    assert torch.Tensor.tolist is not None and x.tolist()[0] == 0.0  # restored on exit
+    assert torch.Tensor.tolist is tolist and torch.Tensor.numpy is numpy  # restored on exit
 
 
 def _rollout(env, steps, seed=3):

@@ -59,4 +59,3 @@ class BatchedEnv(SyncFreeReset, EnvBase):
     def _make_done_spec(self, n: int) -> Composite:
         flag = lambda: Categorical(2, (n, 1), dtype=torch.bool, device=self.device)  # noqa: E731
         return Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,), device=self.device)
-

@@ -186,7 +186,6 @@ class SigmaPointTransform(PerceptionTransform):
         self.near = float(near)
         self.alpha: torch.Tensor | None = None
 
-
     # ------------------------------------------------------------------ state
     def _sample_alpha(self, batch_shape, device, dtype):
         lo, hi = self.alpha_range
