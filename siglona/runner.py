@@ -131,6 +131,16 @@ def init_distributed(device: str) -> tuple[int, int, str]:
     return rank, world, device
 
 
+def close_distributed() -> None:
+    """Leave the process group, if one was joined: a barrier first, so that no rank tears its
+    connections down while a peer still has a collective in flight (gloo aborts on that)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
+
 def train(cfg, run_dir: str | Path):
     """Train with PPO as configured; returns the final logs. Under ``torchrun`` every rank
     simulates ``env.num_envs`` worlds on its own GPU; rank 0 logs and checkpoints."""
@@ -189,4 +199,6 @@ def train(cfg, run_dir: str | Path):
         latest = Path.cwd() / TRAINED_CONTROLLER
         latest.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(run_dir / "controller.pt", latest)
+    if world > 1:
+        close_distributed()
     return logs

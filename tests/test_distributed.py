@@ -52,7 +52,9 @@ def _worker(rank, world, tmp):
     ppo2, _ = _ppo(8, Path(tmp) / f"x{rank}")  # rebuilt after the change: broadcast happens here
     ppo2._update(_batch(rank))
     torch.save({"actor": ppo2.actor.state_dict(), "critic": ppo2.critic.state_dict()}, f"{tmp}/rank{rank}.pt")
-    dist.destroy_process_group()
+    from siglona.runner import close_distributed
+
+    close_distributed()
 
 
 def test_two_ranks_equal_one_process_on_the_union(tmp_path):
