@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch._ops import HigherOrderOperator
 
 aten = torch.ops.aten
 
@@ -62,6 +63,17 @@ class HostReads(TorchDispatchMode):
     data-dependent shapes (``nonzero``, boolean-mask indexing, ``masked_select``, ``unique``) and
     ``Tensor.tolist`` / ``Tensor.numpy``. ``raise_on_read=True`` raises at the first one instead."""
 
+    # Higher-order operators (``torch._higher_order_ops.scan``, as in torchrl's GRU scan backend)
+    # pass through; their bodies are traced graphs of fixed shapes.
+    supports_higher_order_operators = True
+
+    @classmethod
+    def ignore_compile_internals(cls) -> bool:
+        # torch.compile'd code runs compiled under this mode (without this, a user mode makes a
+        # higher-order op's eager call skip its compile and fail); a read at a graph break runs
+        # eagerly and is still found.
+        return True
+
     def __init__(self, raise_on_read: bool = False):
         super().__init__()
         self.raise_on_read = raise_on_read
@@ -76,6 +88,8 @@ class HostReads(TorchDispatchMode):
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
+        if isinstance(func, HigherOrderOperator):
+            return func(*args, **kwargs)  # runs without this mode: its body is not checked
         name = _READ_OPS.get(func)
         if name is not None:
             self._record(name)

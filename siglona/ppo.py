@@ -54,9 +54,11 @@ class PPOConfig:
     print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
     # torch.compile the loss (forward and backward) of each minibatch; the optimiser step stays
     # eager so that learning-rate changes do not recompile. compile_mode None: "reduce-overhead"
-    # (CUDA graphs) on CUDA, "default" on CPU. Not for recurrent (gru) policies. compile None
-    # (the default): on for CUDA with a non-recurrent policy (1.87x per SigLoMa PPO iteration on an
-    # H200), off on the CPU (no gain there, and about 85 s of compiling).
+    # (CUDA graphs) on CUDA, "default" on CPU. A recurrent (gru) policy compiles with the GRU's
+    # scan backend (policy.gru.backend=scan), not with pad. compile None (the default): on for
+    # CUDA with a non-recurrent policy (1.87x per SigLoMa PPO iteration on an H200), off for a
+    # recurrent one (its compiled loss is not yet timed on a GPU) and on the CPU (no gain there,
+    # and about 85 s of compiling).
     compile: bool | None = None
     compile_mode: str | None = None
     # the collector's policy call: torch.compile'd (torchrl's Collector(compile_policy=)) and / or
@@ -164,8 +166,12 @@ class PPO:
         if use_compile is None:
             use_compile = torch.device(self.device).type == "cuda" and not self.recurrent
         if use_compile:
-            if self.recurrent:
-                raise ValueError("algo.compile does not support recurrent (gru) policies")
+            pads = [m for net in (self.actor, self.critic) for m in net.modules()
+                    if getattr(m, "recurrent_backend", "scan") != "scan"]
+            if pads:
+                raise ValueError("algo.compile needs policy.gru.backend=scan for a recurrent policy, "
+                                 f"the GRU's is {pads[0].recurrent_backend!r} (its sequence splitting "
+                                 "has data-dependent shapes)")
             mode = cfg.compile_mode or ("reduce-overhead" if torch.device(self.device).type == "cuda" else "default")
             self._loss_fn = torch.compile(self.loss, mode=mode)
             # CUDA-graph trees: each minibatch's forward + backward is one step of the tree

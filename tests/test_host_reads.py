@@ -105,13 +105,18 @@ def test_sync_free_reset_without_a_done_world_changes_nothing():
         sync_free_reset(_cfg(["env.sync_free_reset=on"]))
 
 
-def test_collector_batch_of_the_sync_free_env_reads_nothing():
+@pytest.mark.parametrize("experiment", ["siglona", "enc_gru"])
+def test_collector_batch_of_the_sync_free_env_reads_nothing(experiment):
+    """A collector batch with resets inside reads nothing, for the recurrent Enc-GRU policy too
+    (its step zeroes the hidden state at is_init without torchrl's ``is_init.any()``). Enc-GRU's
+    PPO update: TorchRL's default ``pad`` backend reads at every sequence; ``scan`` never."""
     from siglona.config import from_dict, to_container
     from siglona.modules import build_policy
     from siglona.pipeline import make_siglona_env
     from siglona.ppo import PPO, PPOConfig
 
-    cfg = _cfg(["task.base=ideal", "env.sync_free_reset=true", "task.episode_s=0.1", "algo.steps_per_env=4"])
+    cfg = _cfg([f"+experiment={experiment}", "task.base=ideal", "env.sync_free_reset=true", "task.episode_s=0.1",
+                "algo.steps_per_env=4", "algo.epochs=1", "algo.num_minibatches=2"])
     env = make_siglona_env(cfg, "cpu")
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in parts.primers:
@@ -124,8 +129,21 @@ def test_collector_batch_of_the_sync_free_env_reads_nothing():
         next(batches)
         with HostReads() as reads:
             batch = next(batches)
-    assert batch["next", "done"].any()  # resets happened inside the batch
-    assert reads.found == [], reads.report()
+        assert batch["next", "done"].any()  # resets happened inside the batch
+        assert reads.found == [], reads.report()
+        if experiment != "enc_gru":
+            return
+        in_gru = {}
+        for backend in ("pad", "scan"):
+            for enc in [m for m in parts.actor.modules()] + [m for m in parts.critic.modules()]:
+                if hasattr(enc, "recurrent_backend"):
+                    enc.recurrent_backend = backend
+            with HostReads() as reads:
+                ppo._update(batch.clone())
+            # the recurrent path: the GRU module and the sequence splitting it calls
+            in_gru[backend] = [r for r in reads.found if "rnn.py" in r.where or "value/utils.py" in r.where]
+    assert len(in_gru["pad"]) > 0  # the reads this backend makes, found
+    assert in_gru["scan"] == [], "\n".join(map(str, in_gru["scan"]))
 
 
 @pytest.mark.needs_go2

@@ -67,7 +67,7 @@ class _ToyEnv(EnvBase):
     """Batched env writing the SigLoMa observation keys; env i's episode lasts ep_len[i] steps."""
 
     def __init__(self, n: int = 4):
-        super().__init__(batch_size=torch.Size([n]))
+        super().__init__(batch_size=torch.Size([n]), device="cpu")
         obs, act = _specs(n)
         self.observation_spec = obs
         self.action_spec = act
@@ -670,3 +670,105 @@ def test_tcn_gemm_equals_conv_with_gradients(T):
     assert TCN(7, [8], impl="auto")._use_gemm(torch.zeros(1, 2, 7)) is False  # CPU input: conv
     with pytest.raises(ValueError, match="impl"):
         TCN(7, [8], impl="fft")
+
+
+def _gru_batch(parts, B=6, T=8, seed=0):
+    """A [B, T] batch with resets inside the rows and stored (input) hidden states."""
+    g = torch.Generator().manual_seed(seed)
+    td = _random_obs((B, T))
+    is_init = torch.rand(B, T, generator=g) < 0.2
+    is_init[:, 0] = torch.rand(B, generator=g) < 0.5
+    td["is_init"] = is_init[..., None]
+    for key in ("actor_gru_hidden", "critic_gru_hidden"):
+        h = torch.randn(B, T, 1, 16, generator=g)
+        td[key] = torch.where(is_init[..., None, None], 0.0, h)  # the primer's zero at resets
+    return td
+
+
+def test_gru_scan_backend_equals_pad_backend_with_gradients():
+    """torchrl's two recurrent backends, the masked scan (default here) and the split-and-pad
+    cuDNN path, give the same sequence outputs and the same gradients for the same weights."""
+    ref = _policy("gru", gru={"hidden_size": 16, "backend": "pad"})
+    scan = _policy("gru", gru={"hidden_size": 16, "backend": "scan"})
+    scan.actor.load_state_dict(ref.actor.state_dict())
+    scan.critic.load_state_dict(ref.critic.state_dict())
+    td = _gru_batch(ref)
+    w = torch.randn(*td.shape, 4, generator=torch.Generator().manual_seed(5))
+    results = []
+    for parts in (ref, scan):
+        out = td.clone()
+        with set_interaction_type(InteractionType.DETERMINISTIC), set_recurrent_mode(True):
+            parts.actor(out)
+            parts.critic(out)
+        (out["loc"] * w).sum().backward()
+        out["state_value"].sum().backward()
+        grads = {n: p.grad.clone() for n, p in [*parts.actor.named_parameters(), *parts.critic.named_parameters()]
+                 if "gru" in n}
+        results.append((out["loc"].detach(), out["state_value"].detach(), grads))
+    (loc_r, v_r, g_r), (loc_s, v_s, g_s) = results
+    torch.testing.assert_close(loc_s, loc_r, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(v_s, v_r, rtol=1e-5, atol=1e-5)
+    assert g_r.keys() == g_s.keys() and len(g_r) == 8  # 4 tensors per GRU, actor and critic
+    for n in g_r:
+        assert g_r[n].abs().sum() > 0, n
+        torch.testing.assert_close(g_s[n], g_r[n], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_gru_step_equals_torchrl_step_mode(layers):
+    """The encoder's own GRU step (no host read) is torchrl GRUModule's step mode: hidden state
+    zeroed where is_init, one cuDNN step, ("next", hidden) written."""
+    parts = _policy("gru", gru={"hidden_size": 16, "num_layers": layers})
+    enc = [m for m in parts.actor.modules() if isinstance(m, EncoderModule)][0]
+    g = torch.Generator().manual_seed(2)
+    td = _random_obs((5,))
+    td["is_init"] = torch.tensor([True, False, True, False, False])[:, None]
+    td["actor_gru_hidden"] = torch.randn(5, layers, 16, generator=g)
+    ours, theirs = td.clone(), td.clone()
+    with torch.no_grad():
+        enc._gru_step(ours, ours["sigma_short"][:, -1])
+        theirs["actor_gru_in"] = theirs["sigma_short"][:, -1]
+        enc.gru(theirs)  # torchrl's own step mode
+    for key in ("actor_gru_out", ("next", "actor_gru_hidden")):
+        torch.testing.assert_close(ours[key], theirs[key], rtol=1e-6, atol=1e-6)
+    # the reset worlds started from zero: their outputs do not depend on the stored hidden
+    moved = td.clone()
+    moved["actor_gru_hidden"] += 1.0
+    with torch.no_grad():
+        enc._gru_step(moved, moved["sigma_short"][:, -1])
+    same = (moved["actor_gru_out"] - ours["actor_gru_out"]).abs().amax(-1) < 1e-7
+    assert same.tolist() == [True, False, True, False, False]
+
+
+def test_gru_backend_is_checked():
+    with pytest.raises(ValueError, match="gru.backend"):
+        _policy("gru", gru={"backend": "cudnn"})
+
+
+def test_zero_state_primer_is_torchrls_primer_without_a_host_read():
+    from torchrl.data import Unbounded
+    from torchrl.envs import TensorDictPrimer
+
+    from siglona.hostsync import HostReads
+    from siglona.modules import ZeroStatePrimer
+
+    spec = {"h": Unbounded(shape=(4, 2, 3))}  # as in an env of 4 worlds, expanded
+    theirs = TensorDictPrimer(spec, expand_specs=True, reset_key="_reset")
+    ours = ZeroStatePrimer(spec, expand_specs=True, reset_key="_reset")
+    stored = torch.randn(4, 2, 3)
+    for mask in ([True, False, True, False], [True] * 4):
+        td = TensorDict(h=stored, _reset=torch.tensor(mask)[:, None], batch_size=[4])
+        ref = theirs._reset_func(td, TensorDict(batch_size=[4]))["h"]
+        with HostReads() as reads:
+            got = ours._reset_func(td, TensorDict(batch_size=[4]))["h"]
+        assert reads.found == []
+        torch.testing.assert_close(got, ref, rtol=0, atol=0)
+        assert torch.equal(got[~torch.tensor(mask)], stored[~torch.tensor(mask)])
+        assert (got[torch.tensor(mask)] == 0).all()
+    # no world reset: the stored state stays (TorchRL's primer writes nothing then)
+    td = TensorDict(h=stored, _reset=torch.zeros(4, 1, dtype=torch.bool), batch_size=[4])
+    assert torch.equal(ours._reset_func(td, TensorDict(batch_size=[4]))["h"], stored)
+    assert "h" not in theirs._reset_func(td, TensorDict(batch_size=[4])).keys()
+    with HostReads() as reads:
+        theirs._reset_func(td, TensorDict(batch_size=[4]))
+    assert len(reads.found) == 1  # its _reset.any()

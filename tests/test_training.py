@@ -1,6 +1,7 @@
 """The PPO trainer and the train.py entry point, end to end on the CPU."""
 
 import json
+import warnings
 from pathlib import Path
 
 import pytest
@@ -447,3 +448,34 @@ def test_bf16_update_matches_float32(tmp_path):
     assert cos > 0.99, cos
     with pytest.raises(ValueError, match="algo.amp"):
         PPOConfig(amp="fp16")
+
+
+def test_compiled_recurrent_loss_gives_the_eager_update():
+    """algo.compile with Enc-GRU (scan backend): the same PPO update as eager on a rollout with
+    resets inside the rows; the pad backend is refused by name."""
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    parts_a = _policy("gru", n=8, gru={"hidden_size": 16})
+    parts_b = _policy("gru", n=8, gru={"hidden_size": 16})
+    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
+    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
+    env = _env_for(parts_a, 8)
+    with torch.no_grad():
+        batch = env.rollout(8, parts_a.rollout_policy, break_when_any_done=False)
+    assert batch["is_init"][:, 1:].any()  # resets inside the sequences
+    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
+    eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_gru_eager", progress=False)
+    comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_gru_comp", progress=False)
+    assert eager.recurrent and comp._loss_fn is not comp.loss
+    before = {k: v.clone() for k, v in eager.actor.state_dict().items()}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _same_update(eager, comp, batch, rtol=1e-4, atol=1e-5)
+    assert not [w for w in caught if "algo.compile" in str(w.message)]  # no fallback to the eager loss
+    assert comp._loss_fn is not comp.loss
+    assert any(not torch.equal(before[k], v) for k, v in eager.actor.state_dict().items())
+    pad = _policy("gru", n=8, gru={"hidden_size": 16, "backend": "pad"})
+    with pytest.raises(ValueError, match="policy.gru.backend=scan"):
+        PPO(_env_for(pad, 8), pad, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_gru_pad",
+            progress=False)

@@ -14,6 +14,7 @@ short_encoder_hidden: []
 gru:
   hidden_size: 32
   num_layers: 1
+  backend: scan       # scan (resets masked: no host reads, compilable) | pad (split at resets, cuDNN)
 distribution: tanh_normal
 init_std: 1.0
 normalize_obs: true

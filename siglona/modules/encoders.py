@@ -38,8 +38,11 @@ from collections.abc import Iterable, Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey, expand_as_right, unravel_key
 from torch import nn
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.envs.transforms.utils import _get_reset
 from torchrl.modules import GRUModule
 
 from .tcn import TCN, make_activation
@@ -52,6 +55,7 @@ __all__ = [
     "EncoderModule",
     "make_gru_module",
     "make_recurrent_primers",
+    "ZeroStatePrimer",
 ]
 
 ENCODERS = ("tcn", "mlp", "gru", "none", "flat")
@@ -194,10 +198,16 @@ def make_gru_module(
     out_key: NestedKey,
     hidden_key: NestedKey,
     num_layers: int = 1,
+    backend: str = "scan",
     device: torch.device | str | None = None,
 ) -> GRUModule:
     """torchrl ``GRUModule`` reading ``[in_key, hidden_key, "is_init"]`` and writing
-    ``[out_key, ("next", *hidden_key)]``; hidden state ``[*B, num_layers, hidden_size]``."""
+    ``[out_key, ("next", *hidden_key)]``; hidden state ``[*B, num_layers, hidden_size]``.
+
+    ``backend`` is its ``recurrent_backend`` for sequences (recurrent mode): ``scan`` restarts
+    the recurrence at ``is_init`` by masking, with fixed shapes (no host reads, compilable);
+    ``pad`` splits each row at ``is_init`` into padded trajectories for cuDNN, which needs the
+    split lengths on the host. Both give the same outputs; step mode is the same for both."""
     hidden_key = unravel_key(hidden_key)
     next_hidden = ("next", *hidden_key) if isinstance(hidden_key, tuple) else ("next", hidden_key)
     return GRUModule(
@@ -206,17 +216,46 @@ def make_gru_module(
         num_layers=num_layers,
         in_keys=[in_key, hidden_key, "is_init"],
         out_keys=[out_key, next_hidden],
+        recurrent_backend=backend,
         device=device,
     )
 
 
+class ZeroStatePrimer(TensorDictPrimer):
+    """``TensorDictPrimer`` of constant defaults (a recurrent state's zeros) whose reset never reads
+    on the host: it writes the default where ``"_reset"`` is set and keeps the stored value
+    elsewhere, with no ``_reset.any()`` first. The result is TorchRL's primer's; random or callable
+    defaults run TorchRL's own reset."""
+
+    def _reset_func(self, tensordict, tensordict_reset):
+        defaults = self.default_value
+        if self.random or callable(defaults) or any(callable(v) for v in defaults.values()):
+            return super()._reset_func(tensordict, tensordict_reset)
+        parent = self.parent
+        if parent is not None and parent.batch_locked and self.primers.shape[: len(parent.shape)] != parent.batch_size:
+            self.primers = self._expand_shape(self.primers)
+        reset = _get_reset(self.reset_key, tensordict)
+        for key, spec in self.primers.items(True, True):
+            value = torch.full(spec.shape, defaults[key], device=spec.device, dtype=spec.dtype)
+            prev = tensordict.get(key, None)
+            if prev is None:
+                prev = torch.zeros_like(value)
+            tensordict_reset.set(key, torch.where(expand_as_right(reset, value), value, prev))
+        self._validated = True
+        return tensordict_reset
+
+
 def make_recurrent_primers(gru_modules: Iterable[GRUModule], init_key: str = "is_init") -> list:
     """Transforms an env needs for the recurrent policy: ``InitTracker`` (writes ``is_init``)
-    then one ``TensorDictPrimer`` per GRU (zero hidden state at reset, hidden key in the
+    then one :class:`ZeroStatePrimer` per GRU (zero hidden state at reset, hidden key in the
     specs so that ``step_mdp`` carries ``("next", hidden)`` to the root)."""
     from torchrl.envs import InitTracker
 
-    return [InitTracker(init_key=init_key), *(m.make_tensordict_primer() for m in gru_modules)]
+    primers = []
+    for m in gru_modules:
+        shape = (m.gru.num_layers, m.gru.hidden_size)
+        primers.append(ZeroStatePrimer({m.in_keys[1]: Unbounded(shape=shape)}, expand_specs=True))
+    return [InitTracker(init_key=init_key), *primers]
 
 
 class EncoderModule(TensorDictModuleBase):
@@ -254,11 +293,31 @@ class EncoderModule(TensorDictModuleBase):
         self.in_keys = in_keys
         self.out_keys = out_keys
 
+    def _gru_step(self, tensordict: TensorDictBase, frame: torch.Tensor) -> None:
+        """One GRU step, torchrl's step mode (hidden state zeroed where ``is_init``) without its
+        ``is_init.any()`` host read: the zeroing is a ``where``."""
+        gru = self.gru.gru
+        hidden_key, init_key = self.gru.in_keys[1], self.gru.in_keys[2]
+        batch = frame.shape[:-1]
+        hidden = tensordict.get(hidden_key, None)
+        if hidden is None:
+            hidden = frame.new_zeros(*batch, gru.num_layers, gru.hidden_size)
+        else:
+            hidden = torch.where(tensordict.get(init_key)[..., None], 0.0, hidden)
+        out, hidden = gru(frame.reshape(-1, 1, frame.shape[-1]),
+                          hidden.reshape(-1, gru.num_layers, gru.hidden_size).transpose(0, 1).contiguous())
+        tensordict.set(self.gru.out_keys[0], out.reshape(*batch, gru.hidden_size))
+        tensordict.set(self.gru.out_keys[1], hidden.transpose(0, 1).reshape(*batch, gru.num_layers, gru.hidden_size))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensors = [tensordict.get(k) for k in self.data_keys]
         if self.gru is not None:
-            tensordict.set(self.gru.in_keys[0], tensors[1][..., -1, :])
-            self.gru(tensordict)
+            frame = tensors[1][..., -1, :]
+            tensordict.set(self.gru.in_keys[0], frame)
+            if self.gru.recurrent_mode:
+                self.gru(tensordict)
+            else:
+                self._gru_step(tensordict, frame)
             tensors.insert(2, tensordict.get(self.gru.out_keys[0]))
         tensordict.set(self.out_key, self.core(*tensors))
         return tensordict

@@ -25,7 +25,10 @@ is an error):
                                   :class:`siglona.modules.TCN`
 ``mlp_encoder_hidden``            long-window MLP of ``mlp``, [128, 32]
 ``short_encoder_hidden``          short-window MLP, [] = flatten (default)
-``gru``                           ``{hidden_size: 32, num_layers: 1}``
+``gru``                           ``{hidden_size: 32, num_layers: 1, backend: scan}``;
+                                  ``backend``: torchrl ``GRUModule``'s ``recurrent_backend``
+                                  for sequences, ``scan`` (resets by masking: no host reads,
+                                  compilable) | ``pad`` (split at resets, cuDNN)
 ``distribution``                  ``tanh_normal`` (default; bounded to the action spec's
                                   low/high) | ``normal`` (IndependentNormal, unbounded)
 ``init_std``                      initial std of the state-independent scale (1.0); for
@@ -103,6 +106,7 @@ __all__ = [
 ]
 
 DISTRIBUTIONS = ("tanh_normal", "normal")
+GRU_BACKENDS = ("scan", "pad")
 ACTOR_FEATURE_KEY = "actor_feature"
 CRITIC_FEATURE_KEY = "critic_feature"
 ACTOR_HIDDEN_KEY = "actor_gru_hidden"
@@ -116,7 +120,7 @@ DEFAULT_POLICY_CFG: dict[str, Any] = {
     "tcn": {"channels": [32, 32, 32], "kernel_size": 5, "dropout": 0.1, "convs_per_block": 2, "impl": "auto"},
     "mlp_encoder_hidden": [128, 32],
     "short_encoder_hidden": [],
-    "gru": {"hidden_size": 32, "num_layers": 1},
+    "gru": {"hidden_size": 32, "num_layers": 1, "backend": "scan"},
     "distribution": "tanh_normal",
     "init_std": 1.0,
     "obs_keys": {
@@ -223,6 +227,8 @@ def resolve_policy_cfg(cfg: Any) -> dict:
     _check_sizes(c, "mlp_encoder_hidden", allow_empty=False)
     for name in ("tcn.kernel_size", "tcn.convs_per_block", "gru.hidden_size", "gru.num_layers"):
         _check_pos_int(c, name)
+    if c["gru"]["backend"] not in GRU_BACKENDS:
+        raise ValueError(f"policy cfg: 'gru.backend' must be one of {GRU_BACKENDS}, got {c['gru']['backend']!r}")
     if c["tcn"]["impl"] not in TCN.IMPLS:
         raise ValueError(f"policy cfg: 'tcn.impl' must be one of {TCN.IMPLS}, got {c['tcn']['impl']!r}")
     d = c["tcn"]["dropout"]
@@ -406,6 +412,7 @@ def _build_encoder(
             out_key=f"{role}_gru_out",
             hidden_key=ACTOR_HIDDEN_KEY if role == "actor" else CRITIC_HIDDEN_KEY,
             num_layers=c["gru"]["num_layers"],
+            backend=c["gru"]["backend"],
             device=device,
         )
     core = SigmaEncoder(
