@@ -25,6 +25,36 @@ class ConfigError(ValueError):
 TORCH_COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
+class CompiledOrEager:
+    """``fn`` through ``torch.compile(dynamic=False, mode=mode)``; if the compiled function fails
+    on its first call (an op or backend this machine's compiler cannot handle), one warning that
+    names ``flag`` and the error, then ``fn`` eagerly from there on (``self.compiled`` is None)."""
+
+    def __init__(self, fn, flag: str, what: str, mode: str | None = None):
+        import torch
+
+        self.eager, self.flag, self.what = fn, flag, what
+        self.compiled = torch.compile(fn, dynamic=False, mode=mode)
+        self._ok = False  # set once the compiled function ran
+
+    def __call__(self, *args):
+        if self.compiled is None:
+            return self.eager(*args)
+        if self._ok:
+            return self.compiled(*args)
+        try:
+            out = self.compiled(*args)
+        except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
+            import warnings
+
+            warnings.warn(f"{self.flag}: the compiled {self.what} failed on its first call "
+                          f"({type(err).__name__}: {str(err)[:300]}); continuing with the eager {self.what}")
+            self.compiled = None
+            return self.eager(*args)
+        self._ok = True
+        return out
+
+
 def to_container(cfg: Any) -> Any:
     """Plain Python containers from an OmegaConf node (resolved), or the value itself."""
     if OmegaConf is not None and isinstance(cfg, (DictConfig, ListConfig)):

@@ -104,43 +104,57 @@ def test_reward_weights_scaled_by_the_policy_period():
     torch.testing.assert_close(terms[0] * 50.0, terms[1], rtol=1e-4, atol=1e-5)
 
 
-def test_compiled_task_step_equals_eager():
+def test_compiled_task_step_and_reset_equal_eager():
     # task.compile: the torch code after the physics as one compiled function gives the eager
-    # step's observations, rewards and flags (float32 round-off), through the whole pipeline.
+    # step's observations, rewards and flags (float32 round-off), through the whole pipeline;
+    # task.compile_reset: the reset's object placement and first observation too (staggered
+    # first episodes: worlds reset inside the rollout).
+    from siglona.config import CompiledOrEager
     from siglona.envs.loco_manip import LocoManipConfig
 
     # task.compile null (the default) is the eager step on the CPU (compiled on CUDA)
     default = _env("sim50").base_env
-    assert default._compiled_step is None
+    assert not isinstance(default._after_physics, CompiledOrEager)
+    assert not isinstance(default._reset_observe, CompiledOrEager)
     with pytest.raises(ValueError, match="task.compile"):
         LocoManipConfig(compile="on")
+    with pytest.raises(ValueError, match="task.compile_reset"):
+        LocoManipConfig(compile_reset=None)
     with pytest.raises(ValueError, match="task.compile_mode"):
         LocoManipConfig(compile_mode="fast")
     outs = []
     for comp in ("false", "true"):
-        env = _env("sim50", [f"task.compile={comp}"], stagger=True)
-        assert (env.base_env._compiled_step is None) is (comp == "false")
+        env = _env("sim50", [f"task.compile={comp}", f"task.compile_reset={comp}", "task.episode_s=0.2"],
+                   stagger=True)
+        for fn in (env.base_env._after_physics, env.base_env._apply_object, env.base_env._reset_observe):
+            assert isinstance(fn, CompiledOrEager) is (comp == "true")
         env.set_seed(5)
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))
+        if comp == "true":
+            b = env.base_env
+            assert all(f.compiled is not None for f in (b._after_physics, b._apply_object, b._reset_observe))
     eager, compiled = outs
     assert eager["next", "reward"].abs().sum() > 0
+    assert eager["next", "done"][:, :-1].any()  # worlds reset inside the rollout
     for key in ("proprio", "critic_obs", "reward", "sigma_short", "sigma_long", "T_world_cam"):
         torch.testing.assert_close(compiled["next", key], eager["next", key], rtol=1e-4, atol=1e-5, msg=key)
+        if key != "reward":  # the root holds the observations after the resets
+            torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5, msg=key)
     for key in ("done", "terminated", "truncated", "success", "task_type"):
         assert torch.equal(compiled["next", key], eager["next", key]), key
     # a compiled step that fails on its first call: one warning, then the eager step
-    env = _env("sim50", ["task.compile=true"], stagger=True)
+    env = _env("sim50", ["task.compile=true", "task.episode_s=0.2"], stagger=True)
 
     def broken(*args):
         raise RuntimeError("no backend")
 
-    env.base_env._compiled_step = broken
+    env.base_env._after_physics.compiled = broken
     env.set_seed(5)
     torch.manual_seed(2)
     with pytest.warns(UserWarning, match="task.compile.*no backend"):
         fallback = env.rollout(15, break_when_any_done=False)
-    assert env.base_env._compiled_step is None
+    assert env.base_env._after_physics.compiled is None
     torch.testing.assert_close(fallback["next", "reward"], eager["next", "reward"])
 
 

@@ -17,7 +17,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from ..config import TORCH_COMPILE_MODES
+from ..config import TORCH_COMPILE_MODES, CompiledOrEager
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv
@@ -106,6 +106,10 @@ class LocoManipConfig:
     # torch.compile mode of that step: None (inductor's default) or "reduce-overhead" (CUDA graphs
     # where inductor can record them), "max-autotune", ...
     compile_mode: str | None = None
+    # torch.compile the reset's torch code the same way (with compile_mode): the object placement
+    # and task targets, and the first observation; the random draws and the physics reset stay
+    # eager, in the eager order. Opt-in: not yet timed on a GPU.
+    compile_reset: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -129,6 +133,8 @@ class LocoManipConfig:
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
         if self.compile not in (None, True, False):
             raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
+        if self.compile_reset not in (True, False):
+            raise ValueError(f"task.compile_reset must be true or false, got {self.compile_reset!r}")
         if self.compile_mode not in TORCH_COMPILE_MODES:
             raise ValueError(f"task.compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
 
@@ -177,9 +183,15 @@ class LocoManipEnv(BatchedEnv):
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
         use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
-        self._compiled_step = (torch.compile(self._after_physics_eager, dynamic=False, mode=cfg.compile_mode)
-                               if use_compile else None)
-        self._compiled_ok = False  # set once the compiled step ran
+        self._after_physics = (CompiledOrEager(self._after_physics_eager, "task.compile", "task step", cfg.compile_mode)
+                               if use_compile else self._after_physics_eager)
+        self._apply_object = self._apply_object_eager
+        self._reset_observe = self._reset_observe_eager
+        if cfg.compile_reset:
+            self._apply_object = CompiledOrEager(self._apply_object_eager, "task.compile_reset",
+                                                 "object placement", cfg.compile_mode)
+            self._reset_observe = CompiledOrEager(self._reset_observe_eager, "task.compile_reset",
+                                                  "reset observation", cfg.compile_mode)
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
@@ -260,8 +272,9 @@ class LocoManipEnv(BatchedEnv):
         zero = torch.zeros(n, device=self.device)
         return torch.stack([obj.float(), x, y, yaw, up.float(), zero, zero, zero], -1)
 
-    def _apply_object(self, state: torch.Tensor, mask: torch.Tensor):
-        """Place the objects of ``state`` and compute the task targets (for the envs in ``mask``)."""
+    def _apply_object_eager(self, state: torch.Tensor, mask: torch.Tensor) -> None:
+        """Place the objects of ``state`` and compute the task targets (for the envs in ``mask``);
+        compiled as ``self._apply_object`` when ``task.compile_reset`` is on."""
         obj = state[:, 0].long()
         rot = self.bank.resting_rotation(obj, state[:, 4].long(), state[:, 3])
         ext = self.bank.extents[obj]
@@ -348,6 +361,11 @@ class LocoManipEnv(BatchedEnv):
         # not F.one_hot: its eager range check reads the device on the host every step
         return (self.task.unsqueeze(-1) == torch.arange(3, device=self.task.device)).float()
 
+    def _reset_observe_eager(self, noise: torch.Tensor | None) -> dict:
+        """The observation of the state after a reset (``self._reset_observe``, compiled when
+        ``task.compile_reset`` is on)."""
+        return self._observe(self._state(), noise)
+
     def _observe(self, s, noise: torch.Tensor | None = None) -> dict:
         n = self.cfg.num_envs
         onehot = self._task_onehot()
@@ -397,7 +415,9 @@ class LocoManipEnv(BatchedEnv):
         self.hold.masked_fill_(mask, 0)
         self.step_count.masked_fill_(mask, 0)
         self.ep_limit.masked_fill_(mask & self.counted, self.max_steps)
-        obs = self._observe(self._state())
+        # drawn here (the eager observation drew it last, after the draw-free state)
+        noise = self._randn(n, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
+        obs = self._reset_observe(noise)
         false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
         return TensorDict({**obs, "success": false.clone(), "done": false,
                            "terminated": false.clone(), "truncated": false.clone()},
@@ -411,26 +431,6 @@ class LocoManipEnv(BatchedEnv):
         noise = self._randn(self.cfg.num_envs, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
         out = self._after_physics(action, clipped, noise)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
-
-    def _after_physics(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None) -> dict:
-        """The step after the physics, compiled when ``task.compile`` is on. If the compiled step
-        fails on its first call (an op or backend this machine's compiler cannot handle), the env
-        goes on eagerly after one warning that names the error."""
-        if self._compiled_step is None:
-            return self._after_physics_eager(action, clipped, noise)
-        if self._compiled_ok:
-            return self._compiled_step(action, clipped, noise)
-        try:
-            out = self._compiled_step(action, clipped, noise)
-        except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
-            import warnings
-
-            warnings.warn(f"task.compile: the compiled task step failed on its first call "
-                          f"({type(err).__name__}: {str(err)[:300]}); continuing with the eager step")
-            self._compiled_step = None
-            return self._after_physics_eager(action, clipped, noise)
-        self._compiled_ok = True
-        return out
 
     def _after_physics_eager(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None) -> dict:
         """Everything of a step after the physics, on tensors only (``task.compile`` compiles it)."""
