@@ -1,7 +1,7 @@
 """Where a SigLoMa training iteration spends its time, on the device that runs it.
 
-For each region (an env step with the transforms, the policy forward, collection of one batch,
-the PPO update of one batch) it prints wall-clock per call, the GPU kernel time inside it, the
+For each region (an env step with the transforms, the policy forward, one collector step with
+its partial reset, collection of one batch without resets, the PPO update of one batch) it prints wall-clock per call, the GPU kernel time inside it, the
 GPU's busy share (kernel time / wall: far below 100 % means the region waits on launches and
 Python, not on arithmetic), kernel launches per call, and the top ops by time. Run on a GPU:
 
@@ -81,7 +81,7 @@ def main(argv=None):
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     algo.compile = args.compile
     ppo = PPO(env, parts, algo, run_dir=tempfile.mkdtemp(), progress=False)
-    ppo.loss.eval()  # collection runs without dropout (PPO._update switches to train and back)
+    ppo._train_mode(False)  # collection runs without dropout (PPO._update switches to train and back)
     state = {"td": env.reset()}
     actor = ppo.rollout_policy
 
@@ -94,6 +94,13 @@ def main(argv=None):
         with torch.no_grad():
             actor(state["td"].clone(False))
 
+    loop = {"td": env.reset()}
+
+    def collector_step():  # what the collector does each step: policy, step, partial reset
+        with torch.no_grad():
+            td = actor(loop["td"])
+            _, loop["td"] = env.step_and_maybe_reset(td)
+
     rollout = {}
 
     def collect():
@@ -104,7 +111,10 @@ def main(argv=None):
     def update():
         ppo._update(rollout["batch"].clone())
 
+    for _ in range(5):  # first episodes end staggered: from here on worlds reset every step
+        collector_step()
     regions = [("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
+               ("collector step, resets", collector_step, 10),
                (f"rollout of {algo.steps_per_env} steps", collect, 2), ("PPO update (one batch)", update, 2)]
     name = torch.cuda.get_device_name(dev) if torch.device(dev).type == "cuda" else "cpu"
     out = {"device": name, "num_envs": n, "compile": args.compile, "overrides": args.set, "regions": {}}

@@ -266,6 +266,13 @@ class PPO:
             p.grad = flat[offset:offset + n].view_as(p).clone()
             offset += n
 
+    def _train_mode(self, mode: bool) -> None:
+        """Train (dropout on) or eval mode for the networks themselves: torchrl's loss module keeps
+        the actor and critic outside its children, so ``self.loss.train()`` alone leaves them as
+        they are."""
+        for net in (self.loss, self.actor, self.critic, self.rollout_policy):
+            net.train(mode)
+
     def _recurrent_mode(self):
         from torchrl.modules import set_recurrent_mode
 
@@ -306,10 +313,10 @@ class PPO:
         off during collection; the observation statistics are updated after the epochs, so the
         first epoch's ratio starts at 1."""
         cfg = self.cfg
-        self.loss.eval()
+        self._train_mode(False)
         with torch.no_grad(), self._recurrent_mode():
             self.gae(batch)
-        self.loss.train()
+        self._train_mode(True)
         data = batch if self.recurrent else batch.reshape(-1)
         self.buffer.empty()
         self.buffer.extend(data)
@@ -341,7 +348,7 @@ class PPO:
                 count += 1
         if self.normalizer is not None:
             self.normalizer.update(batch)
-        self.loss.eval()
+        self._train_mode(False)
         logs = {k: v / max(count, 1) for k, v in sums.items()}
         logs["advantage_std"] = batch["advantage"].std()
         logs["value_target_mean"] = batch["value_target"].mean()
@@ -364,12 +371,12 @@ class PPO:
         """Collect and update until ``max_iterations`` or ``max_minutes``; returns the last logs.
 
         ``on_iteration(ppo, logs)`` is called after each iteration (for videos, evaluation)."""
-        cfg = self.cfg
-        collector = self.make_collector()
         import json
         import sys
 
-        self.loss.eval()  # collection without dropout
+        cfg = self.cfg
+        self._train_mode(False)  # collection without dropout (the collector's spec probe included)
+        collector = self.make_collector()
         if self.iteration == 0 and self.normalizer is not None:
             # Seed the observation statistics from the initial states.
             self.normalizer.update(self.env.reset())

@@ -479,3 +479,28 @@ def test_compiled_recurrent_loss_gives_the_eager_update():
     with pytest.raises(ValueError, match="policy.gru.backend=scan"):
         PPO(_env_for(pad, 8), pad, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_gru_pad",
             progress=False)
+
+
+def test_dropout_only_in_the_update():
+    """The TCN's dropout (table 6: 0.1) is off while collecting and in GAE, on in the minibatch
+    updates: PPO switches the networks themselves (torchrl's loss module does not own them as
+    children, so its own train()/eval() would leave them in train mode)."""
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    parts = _policy("tcn", n=8)
+    calls = []
+    for net in (parts.actor, parts.critic):
+        drop = [m for m in net.modules() if isinstance(m, torch.nn.Dropout)]
+        assert drop and drop[0].p > 0
+        drop[0].register_forward_hook(lambda m, i, o: calls.append((torch.is_grad_enabled(), m.training)))
+    env = _env_for(parts, 8)
+    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, num_minibatches=2, epochs=1, max_iterations=1),
+              run_dir="/tmp/siglona_test_dropout", progress=False)
+    ppo.train()
+    no_grad = [training for grad, training in calls if not grad]
+    with_grad = [training for grad, training in calls if grad]
+    assert no_grad and with_grad  # collection / GAE, and the update, both ran
+    assert not any(no_grad)  # eval mode without gradients: collection and GAE
+    assert all(with_grad)  # train mode in the update
+    assert not parts.actor.training and not parts.critic.training  # left in eval mode for the next collection

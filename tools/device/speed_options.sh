@@ -1,11 +1,13 @@
 # The opt-in speed options against the defaults, at NWORLD (default 8192) worlds, one bench process
 # per option set, within LIMIT s. Back in $OUT: options.json (every set's rows, written after each
 # set) and options.txt (the table: env-steps/s and the ratio to the defaults of the same call).
+# Enc-GRU's backends: ROWS="physics siglona_ppo" SETS="+experiment=enc_gru policy.gru.backend=pad|+experiment=enc_gru"
+# (the first set is the baseline of the ratios; name it "defaults" only for the default config).
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-500}
 NWORLD=${NWORLD:-8192}
 ROWS=${ROWS:-physics siglona_tf siglona_collect_compile siglona_ppo_compile}
-SETS=${SETS:-"defaults|perception.noise.compile=true perception.blind_spot.compile=true|env.sync_free_reset=true|algo.amp=bf16|algo.cudagraph_policy=true|task.compile_mode=reduce-overhead"}
+SETS=${SETS:-"defaults|task.compile_reset=true|perception.noise.compile=true perception.blind_spot.compile=true|algo.amp=bf16|env.sync_free_reset=true task.compile_reset=true|algo.cudagraph_policy=true|task.compile_mode=reduce-overhead"}
 IFS='|' read -ra sets <<< "$SETS"
 mkdir -p /tmp/options
 for i in "${!sets[@]}"; do
@@ -25,9 +27,9 @@ for i, s in enumerate(sets):
     p = Path(f"/tmp/options/{i}.json")
     res[s] = json.loads(p.read_text())["results"].get(n, {}) if p.is_file() else {}
 (out / "options.json").write_text(json.dumps(res, indent=2))
-base = res.get("defaults", {})
+base = res.get(sets[0], {})  # the first set is the baseline
 rows = [k for k in base if not k.endswith("_gb") and isinstance(base[k], float)]
-lines = [f"{n} worlds, env-steps/s (ratio to the defaults of this call)", "| options | " + " | ".join(rows) + " |",
+lines = [f"{n} worlds, env-steps/s (ratio to the first set, {sets[0]}, of this call)", "| options | " + " | ".join(rows) + " |",
          "|---|" + "---|" * len(rows)]
 for s, r in res.items():
     cells = [f"{r[k]:.3g} ({r[k] / base[k]:.2f}x)" if k in r and base.get(k) else "-" for k in rows]
