@@ -309,9 +309,9 @@ class PPO:
         return out
 
     def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
-        """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active here (train mode) and
-        off during collection; the observation statistics are updated after the epochs, so the
-        first epoch's ratio starts at 1."""
+        """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active in the minibatches
+        (train mode) and off in collection and GAE; the observation statistics are updated after
+        the epochs, so the first epoch's ratio starts at 1 up to the dropout's perturbation."""
         cfg = self.cfg
         self._train_mode(False)
         with torch.no_grad(), self._recurrent_mode():
