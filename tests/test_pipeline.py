@@ -126,14 +126,15 @@ def test_compiled_task_step_and_reset_equal_eager():
     for comp in ("false", "true"):
         env = _env("sim50", [f"task.compile={comp}", f"task.compile_reset={comp}", "task.episode_s=0.2"],
                    stagger=True)
-        for fn in (env.base_env._after_physics, env.base_env._apply_object, env.base_env._reset_observe):
+        b = env.base_env
+        fns = (b._after_physics, b._apply_object, b._place_camera, b._reset_observe)
+        for fn in fns:
             assert isinstance(fn, CompiledOrEager) is (comp == "true")
         env.set_seed(5)
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))
-        if comp == "true":
-            b = env.base_env
-            assert all(f.compiled is not None for f in (b._after_physics, b._apply_object, b._reset_observe))
+        if comp == "true":  # no fallback to eager
+            assert all(f.compiled is not None for f in fns)
     eager, compiled = outs
     assert eager["next", "reward"].abs().sum() > 0
     assert eager["next", "done"][:, :-1].any()  # worlds reset inside the rollout

@@ -107,8 +107,8 @@ class LocoManipConfig:
     # where inductor can record them), "max-autotune", ...
     compile_mode: str | None = None
     # torch.compile the reset's torch code the same way (with compile_mode): the object placement
-    # and task targets, and the first observation; the random draws and the physics reset stay
-    # eager, in the eager order. Opt-in: not yet timed on a GPU.
+    # and task targets, the camera mount and the first observation; the random draws and the
+    # physics reset stay eager, in the eager order. Opt-in: not yet timed on a GPU.
     compile_reset: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
@@ -187,7 +187,10 @@ class LocoManipEnv(BatchedEnv):
                                if use_compile else self._after_physics_eager)
         self._apply_object = self._apply_object_eager
         self._reset_observe = self._reset_observe_eager
+        self._place_camera = self._place_camera_eager
         if cfg.compile_reset:
+            self._place_camera = CompiledOrEager(self._place_camera_eager, "task.compile_reset",
+                                                 "camera placement", cfg.compile_mode)
             self._apply_object = CompiledOrEager(self._apply_object_eager, "task.compile_reset",
                                                  "object placement", cfg.compile_mode)
             self._reset_observe = CompiledOrEager(self._reset_observe_eager, "task.compile_reset",
@@ -308,8 +311,14 @@ class LocoManipEnv(BatchedEnv):
         cr, n = self.cfg.camera_randomization, self.cfg.num_envs
         if not cr.enabled:
             return
-        dpos = self.cam_pos_noise * (2 * self._rand(n, 3) - 1)
-        drot = self.cam_rot_noise * (2 * self._rand(n, 3) - 1)
+        u_pos, u_rot = self._rand(n, 3), self._rand(n, 3)
+        self._place_camera(u_pos, u_rot, mask)
+
+    def _place_camera_eager(self, u_pos: torch.Tensor, u_rot: torch.Tensor, mask: torch.Tensor) -> None:
+        """The camera mount of the worlds in ``mask`` from uniform draws in [0, 1) (compiled as
+        ``self._place_camera`` when ``task.compile_reset`` is on)."""
+        dpos = self.cam_pos_noise * (2 * u_pos - 1)
+        drot = self.cam_rot_noise * (2 * u_rot - 1)
         # Perturbation in the base frame: R = Rz(yaw) Ry(pitch) Rx(roll) applied to the nominal mount.
         q = quat_from_euler_zyx(drot[:, 2], drot[:, 1], drot[:, 0])
         rot = quat_to_mat(q) @ self.cam_rot_b
