@@ -28,11 +28,18 @@ def td(pts, valid=None):
     return TensorDict({"sigma_points": pts, "sigma_valid": valid}, [B])
 
 
-def run(t, frames, valids=None):
+def run(t, frames, valids=None, resets=None):
+    """Frames through ``t``: a full reset at step 0, a partial reset with the mask ``resets[s]``
+    at the steps it names, a step otherwise."""
     outs = []
     for s, f in enumerate(frames):
         data = td(f.clone(), None if valids is None else valids[s])
-        data = t._reset(TensorDict({}, [f.shape[0]]), data) if s == 0 else t(data)
+        if s == 0:
+            data = t._reset(TensorDict({}, [f.shape[0]]), data)
+        elif resets and s in resets:
+            data = t._reset(TensorDict({"_reset": resets[s][:, None]}, [f.shape[0]]), data)
+        else:
+            data = t(data)
         outs.append((data["sigma_points"].clone(), data["sigma_valid"].clone()))
     return outs
 
@@ -177,10 +184,11 @@ def test_compiled_step_equals_eager(noise_per):
     frames = [sigma_like(E, g) for _ in range(steps)]
     valids = [torch.rand(E, generator=g) > 0.3 for _ in range(steps)]
     kw = dict(noise_per=noise_per, max_delay_s=0.05, refresh_steps=(1, 3), drop_prob=0.2, seed=4)
-    eager = run(SigmaPointNoise(**kw), frames, valids)
+    resets = {4: torch.tensor([True, False, True, False, False, True]), 9: torch.tensor([False] * 5 + [True])}
+    eager = run(SigmaPointNoise(**kw), frames, valids, resets)
     tf = SigmaPointNoise(**kw, compile=True)
     assert tf.compiled and not SigmaPointNoise().compiled
-    compiled = run(tf, frames, valids)
+    compiled = run(tf, frames, valids, resets)  # the partial resets through the compiled reset too
     assert any(not torch.equal(e[0], frames[s]) for s, e in enumerate(eager))  # the noise is on
     for (cp, cv), (ep, ev) in zip(compiled, eager):
         torch.testing.assert_close(cp, ep, rtol=1e-5, atol=1e-6)

@@ -34,16 +34,22 @@ class PerceptionTransform(Transform):
     # the pure tensor function of a subclass's step (a staticmethod), which ``compiled`` sends
     # through ``torch.compile``; the subclass calls it as ``self._step_fn``
     _pure_step = None
+    # the same for the partial reset's computation after its draws (``self._reset_fn``), if any
+    _pure_reset = None
 
     @property
     def compiled(self) -> bool:
-        """Whether the step's pure function goes through ``torch.compile`` (settable)."""
+        """Whether the step's (and the reset's) pure function goes through ``torch.compile``
+        (settable)."""
         return self._step_fn is not type(self)._pure_step
 
     @compiled.setter
     def compiled(self, on: bool):
         fn = type(self)._pure_step
         self._step_fn = torch.compile(fn, dynamic=False) if on else fn
+        reset = type(self)._pure_reset
+        if reset is not None:
+            self._reset_fn = torch.compile(reset, dynamic=False) if on else reset
 
     # ------------------------------------------------------------------ plumbing
     @property

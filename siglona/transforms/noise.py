@@ -13,7 +13,7 @@ from torchrl.data import Bounded, Categorical, Composite
 from siglona.transforms._geometry import axis_angle_to_matrix
 from siglona.transforms._stateful import PerceptionTransform
 
-__all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_step"]
+__all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_reset", "sigma_noise_step"]
 
 
 def shape_noise(pts, valid, scale, R):
@@ -55,6 +55,36 @@ def sigma_noise_step(pts, valid, ring, ring_valid, head, since_reset, delay_step
     held = torch.where(update[..., None, None], delayed, held)
     held_valid = torch.where(update, delayed_valid, held_valid)
     return since_reset, countdown, held, held_valid
+
+
+def sigma_noise_reset(pts, valid, mask, scale, rotvec, delay, interval, frame_scale, frame_rotvec, noise_on,
+                      episode_scale, episode_rot, delay_steps, countdown, since_reset, ring, ring_valid, head,
+                      held, held_valid):
+    """The partial reset of :class:`SigmaPointNoise` after its random draws, on tensors only
+    (compiled with ``compile=True``): the worlds in ``mask`` take the episode noise
+    ``scale`` / ``rotvec``, the ``delay`` and refresh ``interval`` drawn for them, and their
+    noisy frame (``frame_scale`` / ``frame_rotvec`` for per-frame noise, else the episode's;
+    none without ``noise_on``) in the current ring slot and as the held output. Writes the ring in
+    place; returns ``(episode_scale, episode_rot, delay_steps, countdown, since_reset, held,
+    held_valid)``."""
+    m3 = mask[..., None, None]
+    episode_scale = torch.where(mask, scale, episode_scale)
+    episode_rot = torch.where(m3, axis_angle_to_matrix(rotvec), episode_rot)
+    delay_steps = torch.where(mask, delay, delay_steps)
+    countdown = torch.where(mask, interval, countdown)
+    since_reset = torch.where(mask, torch.zeros_like(since_reset), since_reset)
+    if not noise_on:
+        noisy = pts
+    elif frame_scale is not None:
+        noisy = shape_noise(pts, valid, frame_scale, axis_angle_to_matrix(frame_rotvec))
+    else:
+        noisy = shape_noise(pts, valid, episode_scale, episode_rot)
+    h = head.reshape(1)  # the current slot, without reading the head on the host
+    ring.index_copy_(0, h, torch.where(m3, noisy, ring.index_select(0, h)[0]).unsqueeze(0))
+    ring_valid.index_copy_(0, h, torch.where(mask, valid, ring_valid.index_select(0, h)[0]).unsqueeze(0))
+    held = torch.where(m3, noisy, held)
+    held_valid = torch.where(mask, valid, held_valid)
+    return episode_scale, episode_rot, delay_steps, countdown, since_reset, held, held_valid
 
 
 class SigmaPointNoise(PerceptionTransform):
@@ -102,6 +132,7 @@ class SigmaPointNoise(PerceptionTransform):
     """
 
     _pure_step = staticmethod(sigma_noise_step)  # what ``compiled`` sends through torch.compile
+    _pure_reset = staticmethod(sigma_noise_reset)
 
     def __init__(
         self,
@@ -231,19 +262,20 @@ class SigmaPointNoise(PerceptionTransform):
             self._allocate(pts, valid)
             return self._write(tensordict_reset)
         m = self._get_reset_mask(tensordict, batch, device)
-        m3 = m[..., None, None]
+        # the draws, in the order of the eager definition: episode noise, delay, refresh interval,
+        # then the frame's noise
         scale, rotvec = self._draw_noise(batch, device, pts.dtype)
-        self.episode_scale = torch.where(m, scale, self.episode_scale)
-        self.episode_rot = torch.where(m3, axis_angle_to_matrix(rotvec), self.episode_rot)
-        self.delay_steps = torch.where(m, self._draw_delay(batch, device), self.delay_steps)
-        self.countdown = torch.where(m, self._draw_interval(batch, device), self.countdown)
-        self.since_reset = torch.where(m, torch.zeros_like(self.since_reset), self.since_reset)
-        noisy = self._noisy(pts, valid)
-        h = self._head.reshape(1)  # the current slot, without reading the head on the host
-        self.ring.index_copy_(0, h, torch.where(m3, noisy, self.ring.index_select(0, h)[0]).unsqueeze(0))
-        self.ring_valid.index_copy_(0, h, torch.where(m, valid, self.ring_valid.index_select(0, h)[0]).unsqueeze(0))
-        self.held = torch.where(m3, noisy, self.held)
-        self.held_valid = torch.where(m, valid, self.held_valid)
+        delay = self._draw_delay(batch, device)
+        interval = self._draw_interval(batch, device)
+        noise_on = self.scale_std != 0.0 or self.rot_std != 0.0
+        frame_scale = frame_rotvec = None
+        if noise_on and self.noise_per == "frame":
+            frame_scale, frame_rotvec = self._draw_noise(batch, device, pts.dtype)
+        (self.episode_scale, self.episode_rot, self.delay_steps, self.countdown, self.since_reset, self.held,
+         self.held_valid) = self._reset_fn(
+            pts, valid, m, scale, rotvec, delay, interval, frame_scale, frame_rotvec, noise_on, self.episode_scale,
+            self.episode_rot, self.delay_steps, self.countdown, self.since_reset, self.ring, self.ring_valid,
+            self._head, self.held, self.held_valid)
         return self._write(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
