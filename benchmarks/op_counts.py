@@ -5,6 +5,10 @@ device-independent measure of that overhead (one caveat: on the CPU ``clip_grad_
 loop over the parameters, on CUDA they use foreach / fused kernels). Runs on the CPU:
 
     python benchmarks/op_counts.py [--top 12]
+
+``--set`` passes config overrides to the SigLoMa task. With compiled parts (``task.compile=true``,
+``perception.sigma.compile=true``, ...; the CUDA defaults are the first two) the compiled functions
+run compiled and only the ops dispatched outside them count, i.e. what stays eager on a GPU.
 """
 
 from __future__ import annotations
@@ -28,6 +32,10 @@ class OpCounter(TorchDispatchMode):
         self.total = 0
         self.where = collections.Counter()
 
+    @classmethod
+    def ignore_compile_internals(cls) -> bool:
+        return True  # torch.compile'd functions run compiled: their fused kernels are not counted
+
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         self.total += 1
         frames = [f for f in traceback.extract_stack(limit=40)
@@ -46,6 +54,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--top", type=int, default=8)
     ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="config overrides of the SigLoMa task")
     args = ap.parse_args()
     from hydra import compose, initialize_config_dir
 
@@ -55,7 +64,7 @@ def main():
     from siglona.runner import make_env
 
     rows = []
-    for task, ov in [("locomotion", ["task=locomotion"]), ("siglona", ["+experiment=siglona"])]:
+    for task, ov in [("locomotion", ["task=locomotion"]), ("siglona", ["+experiment=siglona", *args.set])]:
         with initialize_config_dir(str(ROOT / "conf"), version_base=None):
             cfg = compose("config", ["device=cpu", f"env.num_envs={args.num_envs}", *ov])
         env = make_env(cfg, "cpu")
@@ -68,6 +77,13 @@ def main():
             env.step(td.clone())
             step = count(lambda: env.step(td.clone()))
             act = count(lambda: parts.actor(td.clone()))
+            half = (torch.arange(args.num_envs) % 2 == 0).view(-1, 1)
+
+            def partial_reset():  # every other world, as the collector's reset after a done
+                env.reset(td.clone().set("_reset", half))
+
+            partial_reset()  # compiles, where anything is compiled
+            reset = count(partial_reset)
             batch = env.rollout(pc.steps_per_env, parts.actor, break_when_any_done=False, auto_reset=True)
             ppo.gae(batch)
         mb = batch.reshape(-1)[: max(1, batch.numel() // pc.num_minibatches)]
@@ -80,17 +96,19 @@ def main():
             torch.nn.utils.clip_grad_norm_(ppo.loss.parameters(), pc.max_grad_norm)
 
         upd = count(minibatch)
-        rows.append((task, step, act, upd))
+        rows.append((task, step, reset, act, upd))
         env.close()
 
-    print("| task | env step (with transforms) | policy forward | PPO minibatch (loss + backward + clip) |")
-    print("|---|---|---|---|")
-    for task, step, act, upd in rows:
-        print(f"| {task} | {step.total} | {act.total} | {upd.total} |")
-    for task, step, _, _ in rows:
-        print(f"\n{task} env step, top sources:")
-        for where, n in step.where.most_common(args.top):
-            print(f"  {n:5d}  {where}")
+    print("| task | env step (with transforms) | partial reset (half the worlds) | policy forward "
+          "| PPO minibatch (loss + backward + clip) |")
+    print("|---|---|---|---|---|")
+    for task, step, reset, act, upd in rows:
+        print(f"| {task} | {step.total} | {reset.total} | {act.total} | {upd.total} |")
+    for task, step, reset, _, _ in rows:
+        for name, c in (("env step", step), ("partial reset", reset)):
+            print(f"\n{task} {name}, top sources:")
+            for where, n in c.where.most_common(args.top):
+                print(f"  {n:5d}  {where}")
 
 
 if __name__ == "__main__":
