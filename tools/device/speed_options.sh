@@ -1,7 +1,7 @@
 # The opt-in speed options against the defaults, at NWORLD (default 8192) worlds, one bench process
 # per option set, within LIMIT s. Back in $OUT: options.json (every set's rows, written after each
 # set) and options.txt (the table: env-steps/s and the ratio to the defaults of the same call).
-# Enc-GRU's backends: ROWS="physics siglona_ppo" SETS="+experiment=enc_gru policy.gru.backend=pad|+experiment=enc_gru"
+# Enc-GRU's backends: ROWS="physics siglona_collect siglona_ppo" SETS="+experiment=enc_gru policy.gru.backend=pad|+experiment=enc_gru"
 # (the first set is the baseline of the ratios; name it "defaults" only for the default config).
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-500}
