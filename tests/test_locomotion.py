@@ -78,3 +78,25 @@ def test_bad_config_is_one_clear_error():
         LocomotionConfig(num_envs=2, device="cpu", rewards={"tracking_foo": 1.0})
     with pytest.raises(ValueError, match="num_envs"):
         LocomotionConfig(num_envs=0, device="cpu")
+
+
+def test_compiled_go2_reset_equals_eager():
+    # Go2.compile_reset() (task.compile_reset): the standing state and the randomised model fields
+    # through torch.compile give the eager reset's state and fields, from the same draws
+    from siglona.config import CompiledOrEager
+
+    envs = [LocomotionEnv(LocomotionConfig(num_envs=4, device="cpu"), seed=0) for _ in range(2)]
+    envs[1].robot.compile_reset()
+    mask = torch.tensor([True, False, True, True])
+    for env in envs:
+        env.reset()
+        env.robot.reset(mask, torch.Generator().manual_seed(3))
+    eager, compiled = envs[0].robot, envs[1].robot
+    assert isinstance(compiled._standing_state, CompiledOrEager) and compiled._standing_state.compiled is not None
+    assert compiled._model_fields.compiled is not None  # ran compiled, no fallback
+    torch.testing.assert_close(compiled.sim.qpos, eager.sim.qpos)
+    torch.testing.assert_close(compiled.sim.qvel, eager.sim.qvel)
+    for name, field in eager.sim.model_fields.items():
+        torch.testing.assert_close(compiled.sim.model_fields[name], field, msg=name)
+    torch.testing.assert_close(compiled.friction, eager.friction)
+    assert eager.friction[mask].unique().numel() == 3  # the worlds reset drew their own friction

@@ -213,43 +213,75 @@ class Go2:
               yaw: torch.Tensor | None = None):
         """Reset the worlds in ``mask`` to a randomised standing state (and resample physics)."""
         n, dev, ic = self.num_envs, self.device, self.init_cfg
-        qpos = self.sim.init_qpos.expand(n, -1).clone()
-        if origin_xy is not None:
-            qpos[:, 0:2] = origin_xy
-        if ic.xy_range > 0:
-            qpos[:, 0:2] += self._uniform(-ic.xy_range, ic.xy_range, (n, 2), gen)
+        u_xy = self._uniform(-ic.xy_range, ic.xy_range, (n, 2), gen) if ic.xy_range > 0 else None
         if yaw is None:
             yaw = self._uniform(-torch.pi, torch.pi, (n,), gen) if ic.random_yaw else torch.zeros(n, device=dev)
-        zero = torch.zeros(n, device=dev)
-        qpos[:, 3:7] = quat_from_euler_zyx(yaw, zero, zero)
-        qpos[:, 7:19] = self.default_joint_pos * self._uniform(*ic.joint_scale, (n, 12), gen)
-        lo, hi = self.joint_limits.unbind(-1)
-        qpos[:, 7:19] = torch.minimum(torch.maximum(qpos[:, 7:19], lo), hi)
-        qvel = torch.zeros(n, self.mjm.nv, device=dev)
-        qvel[:, 0:3] = self._uniform(-ic.lin_vel, ic.lin_vel, (n, 3), gen)
-        qvel[:, 3:6] = self._uniform(-ic.ang_vel, ic.ang_vel, (n, 3), gen)
+        joint_scale = self._uniform(*ic.joint_scale, (n, 12), gen)
+        lin_vel = self._uniform(-ic.lin_vel, ic.lin_vel, (n, 3), gen)
+        ang_vel = self._uniform(-ic.ang_vel, ic.ang_vel, (n, 3), gen)
+        qpos, qvel = self._standing_state(origin_xy, u_xy, yaw, joint_scale, lin_vel, ang_vel)
         ctrl = self.default_joint_pos.expand(n, 12)
         self.randomize(mask, gen)
         self.sim.reset(mask, qpos, qvel, ctrl)
 
-    def randomize(self, mask: torch.Tensor, gen: torch.Generator):
-        """Sample friction, restitution, base mass and COM for the worlds in ``mask``."""
-        rc, n = self.rand_cfg, self.num_envs
+    def compile_reset(self, mode: str | None = None) -> None:
+        """Send the reset's computation after its draws (standing state, model fields) through
+        ``torch.compile`` (``task.compile_reset``); the draws stay eager, in the same order."""
+        from ..config import CompiledOrEager
+
+        self._standing_state = CompiledOrEager(self._standing_state_eager, "task.compile_reset",
+                                               "Go2 standing state", mode)
+        self._model_fields = CompiledOrEager(self._model_fields_eager, "task.compile_reset",
+                                             "Go2 model fields", mode)
+
+    def _standing_state_eager(self, origin_xy, u_xy, yaw, joint_scale, lin_vel, ang_vel):
+        """``(qpos, qvel)`` of the standing state from the reset's draws."""
+        n = yaw.shape[0]
+        qpos = self.sim.init_qpos.expand(n, -1).clone()
+        if origin_xy is not None:
+            qpos[:, 0:2] = origin_xy
+        if u_xy is not None:
+            qpos[:, 0:2] += u_xy
+        zero = torch.zeros_like(yaw)
+        qpos[:, 3:7] = quat_from_euler_zyx(yaw, zero, zero)
+        lo, hi = self.joint_limits.unbind(-1)
+        qpos[:, 7:19] = torch.minimum(torch.maximum(self.default_joint_pos * joint_scale, lo), hi)
+        qvel = torch.zeros(n, self.mjm.nv, device=yaw.device)
+        qvel[:, 0:3] = lin_vel
+        qvel[:, 3:6] = ang_vel
+        return qpos, qvel
+
+    _standing_state = _standing_state_eager
+
+    def _model_fields_eager(self, mu, restitution, added_mass, com_shift):
+        """Per-world ``(friction, solref, mass, ipos)`` from the randomisation's draws (``None``:
+        the model's defaults)."""
         fields = self.sim.default_model_fields
         friction = fields["geom_friction"].clone()
         solref = fields["geom_solref"].clone()
         mass = fields["body_mass"].clone()
         ipos = fields["body_ipos"].clone()
+        if mu is not None:
+            friction[:, self.contact_geoms, 0] = mu.unsqueeze(-1)
+            solref[:, self.foot_geoms, 1] = restitution_to_damping_ratio(restitution).unsqueeze(-1)
+            mass[:, self.base_body] += added_mass
+            ipos[:, self.base_body] += com_shift
+        return friction, solref, mass, ipos
+
+    _model_fields = _model_fields_eager
+
+    def randomize(self, mask: torch.Tensor, gen: torch.Generator):
+        """Sample friction, restitution, base mass and COM for the worlds in ``mask``."""
+        rc, n = self.rand_cfg, self.num_envs
+        mu = restitution = dm = com = None
         if rc.enabled:
             mu = self._uniform(*rc.friction, (n,), gen)
-            friction[:, self.contact_geoms, 0] = mu.unsqueeze(-1)
-            zeta = restitution_to_damping_ratio(self._uniform(*rc.restitution, (n,), gen))
-            solref[:, self.foot_geoms, 1] = zeta.unsqueeze(-1)
+            restitution = self._uniform(*rc.restitution, (n,), gen)
             dm = self._uniform(*rc.added_mass, (n,), gen)
-            mass[:, self.base_body] += dm
-            ipos[:, self.base_body] += self._uniform(*rc.com_shift, (n, 3), gen)
+            com = self._uniform(*rc.com_shift, (n, 3), gen)
             self.friction = torch.where(mask, mu, self.friction)
             self.added_mass = torch.where(mask, dm, self.added_mass)
+        friction, solref, mass, ipos = self._model_fields(mu, restitution, dm, com)
         self.sim.randomize(mask, geom_friction=friction, geom_solref=solref, body_mass=mass,
                            body_ipos=ipos)
 

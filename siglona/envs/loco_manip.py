@@ -107,8 +107,9 @@ class LocoManipConfig:
     # where inductor can record them), "max-autotune", ...
     compile_mode: str | None = None
     # torch.compile the reset's torch code the same way (with compile_mode): the object placement
-    # and task targets, the camera mount and the first observation; the random draws and the
-    # physics reset stay eager, in the eager order. Opt-in: not yet timed on a GPU.
+    # and task targets, the camera mount, the Go2's standing state and model fields, and the first
+    # observation; the random draws and the physics reset stay eager, in the eager order. Opt-in:
+    # not yet timed on a GPU.
     compile_reset: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
@@ -189,6 +190,9 @@ class LocoManipEnv(BatchedEnv):
         self._reset_observe = self._reset_observe_eager
         self._place_camera = self._place_camera_eager
         if cfg.compile_reset:
+            go2 = getattr(self.base, "go2", None)
+            if go2 is not None:  # the simulated base: its standing state and model fields
+                go2.compile_reset(cfg.compile_mode)
             self._place_camera = CompiledOrEager(self._place_camera_eager, "task.compile_reset",
                                                  "camera placement", cfg.compile_mode)
             self._apply_object = CompiledOrEager(self._apply_object_eager, "task.compile_reset",
