@@ -186,9 +186,6 @@ class LocoManipEnv(BatchedEnv):
         use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
         self._after_physics = (CompiledOrEager(self._after_physics_eager, "task.compile", "task step", cfg.compile_mode)
                                if use_compile else self._after_physics_eager)
-        self._apply_object = self._apply_object_eager
-        self._reset_observe = self._reset_observe_eager
-        self._place_camera = self._place_camera_eager
         if cfg.compile_reset:
             go2 = getattr(self.base, "go2", None)
             if go2 is not None:  # the simulated base: its standing state and model fields
@@ -301,6 +298,8 @@ class LocoManipEnv(BatchedEnv):
         self.yaw_opt.copy_(torch.where(mask, tgt.yaw, self.yaw_opt))
         self.pitch_opt.copy_(torch.where(mask, tgt.pitch, self.pitch_opt))
 
+    _apply_object = _apply_object_eager
+
     def _near_robot_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
         """A robot pose whose EE lies near the hint -> optimal segment, facing the approach."""
         n, sp = self.cfg.num_envs, self.cfg.spawn
@@ -328,6 +327,8 @@ class LocoManipEnv(BatchedEnv):
         rot = quat_to_mat(q) @ self.cam_rot_b
         T = make_transform(rot, self.cam_pos_b + dpos)
         self.T_base_cam.copy_(torch.where(mask.view(-1, 1, 1), T, self.T_base_cam))
+
+    _place_camera = _place_camera_eager
 
     # -- observations --------------------------------------------------------------------------
     def camera_pose(self) -> torch.Tensor:
@@ -378,6 +379,8 @@ class LocoManipEnv(BatchedEnv):
         """The observation of the state after a reset (``self._reset_observe``, compiled when
         ``task.compile_reset`` is on)."""
         return self._observe(self._state(), noise)
+
+    _reset_observe = _reset_observe_eager
 
     def _observe(self, s, noise: torch.Tensor | None = None) -> dict:
         n = self.cfg.num_envs

@@ -40,7 +40,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, expand_as_right, unravel_key
 from torch import nn
-from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.transforms.utils import _get_reset
 from torchrl.modules import GRUModule
@@ -251,10 +250,7 @@ def make_recurrent_primers(gru_modules: Iterable[GRUModule], init_key: str = "is
     specs so that ``step_mdp`` carries ``("next", hidden)`` to the root)."""
     from torchrl.envs import InitTracker
 
-    primers = []
-    for m in gru_modules:
-        shape = (m.gru.num_layers, m.gru.hidden_size)
-        primers.append(ZeroStatePrimer({m.in_keys[1]: Unbounded(shape=shape)}, expand_specs=True))
+    primers = [ZeroStatePrimer(m.make_tensordict_primer().primers, expand_specs=True) for m in gru_modules]
     return [InitTracker(init_key=init_key), *primers]
 
 
