@@ -16,7 +16,9 @@
 # same machine); with FULL=1 they come back too, as full_a.tar, full_b.tar, ... (under 15 MiB
 # each) in place of the stripped checkpoints (tools/ship_policy.py strips them here). Unpacked into
 # an ignored folder (.sweep/), carried, and named in RESUME_FROM, they continue the sweep in a later
-# session.
+# session. PACK=latest packs each run's latest kept full checkpoint instead (left in /tmp/sweep_latest
+# too: RESUME_FROM=/tmp/sweep_latest continues every run where it stopped), for rows that started at
+# different iterations and catch up over several calls (ITERS the common target).
 source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-570}
 EXPS=${EXPS:-siglona enc_mlp enc_gru no_tcn no_asc no_hint}
@@ -65,7 +67,11 @@ for e in $EXPS; do  # a run that kept nothing (it failed, or ran under KEEP iter
 done
 echo "== equal budget: iteration ${N:-none} (kept every $KEEP) is the last that every run with kept checkpoints reached" >> $L
 : > /tmp/sweep/equal.txt
-rm -rf /tmp/sweep_resume && mkdir -p /tmp/sweep_resume
+rm -rf /tmp/sweep_resume /tmp/sweep_latest && mkdir -p /tmp/sweep_resume /tmp/sweep_latest
+for e in $EXPS; do  # each run's latest kept checkpoint too (what PACK=latest packs, and continues)
+  last=$(ls /tmp/sweep/$e/checkpoint_it*.pt 2> /dev/null | sort | tail -1)
+  [ -n "$last" ] && cp "$last" /tmp/sweep_latest/$e.pt && echo "== $e: latest kept $(basename $last)" >> $L
+done
 for e in $EXPS; do
   { echo "-- $e"; tail -3 /tmp/sweep/$e.txt; } >> $L
   c=/tmp/sweep/$e/checkpoint_it$(printf %06d ${N:-0}).pt
@@ -82,6 +88,7 @@ sed -i 's/,$//' /tmp/sweep/equal.txt
 # tars under the 16 MiB a returned file may have: the stripped checkpoints (about 2.2 MiB each) as
 # checkpoints_a.tar, ..., or with FULL=1 the full ones (about 7 MiB each) as full_a.tar, ...
 if [ "${FULL:-0}" = 1 ]; then src=/tmp/sweep_resume; pre=full; else src=/tmp/sweep_pack; pre=checkpoints; fi
+[ "${PACK:-equal}" = latest ] && { src=/tmp/sweep_latest; pre=full; }  # full, each run's latest
 python tools/device/pack.py "$src" "$OUT" "$pre" >> $L 2>&1
 python - "$OUT/metrics.jsonl" $EXPS <<'EOF' 2>> $L
 import json, sys
