@@ -3,6 +3,9 @@
 state and the curriculum's replay store are left out (not needed to evaluate or export).
 
     python tools/ship_policy.py outputs/<run>/checkpoint.pt [--note "trained on ..."]
+    python tools/ship_policy.py <ckpt> <ckpt> ... --out-dir <dir> [--prefix <name>]
+
+With ``--out-dir``, each checkpoint is stripped into ``<dir>/<prefix>_it<iteration>.pt``.
 """
 
 import argparse
@@ -14,21 +17,39 @@ from siglona.evaluation import shipped_policy_path
 from siglona.ppo import load_checkpoint, save_checkpoint
 
 
+def ship(src: Path, out: Path, note: str) -> None:
+    """Write ``src``'s actor, critic, counters and metadata (with ``note``) to ``out``."""
+    state = load_checkpoint(src, map_location="cpu")
+    if "config" not in state.get("meta", {}):
+        raise ValueError(f"{src} holds no training config (meta.config)")
+    keep = {k: state[k] for k in ("actor", "critic", "iteration", "frames", "lr", "meta")}
+    keep["meta"] = dict(keep["meta"], shipped_from=str(Path(src).name), note=note)
+    save_checkpoint(Path(out), keep)
+    back = torch.load(out, weights_only=True)
+    print(f"{out}: iteration {back['iteration']}, {back['frames']:.3e} frames, "
+          f"{Path(out).stat().st_size / 2**20:.2f} MiB")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkpoint")
-    ap.add_argument("--out", default=str(shipped_policy_path()))
+    ap.add_argument("checkpoint", nargs="+")
+    ap.add_argument("--out", default=None, help="the output file (one checkpoint; default: the shipped policy)")
+    ap.add_argument("--out-dir", default=None, help="strip every checkpoint into this folder")
+    ap.add_argument("--prefix", default="policy", help="with --out-dir: file names <prefix>_it<N>.pt")
     ap.add_argument("--note", default="", help="stored as meta.note (device, budget, command)")
     args = ap.parse_args()
-    state = load_checkpoint(args.checkpoint, map_location="cpu")
-    if "config" not in state.get("meta", {}):
-        raise ValueError(f"{args.checkpoint} holds no training config (meta.config)")
-    keep = {k: state[k] for k in ("actor", "critic", "iteration", "frames", "lr", "meta")}
-    keep["meta"] = dict(keep["meta"], shipped_from=str(Path(args.checkpoint).name), note=args.note)
-    save_checkpoint(Path(args.out), keep)
-    back = torch.load(args.out, weights_only=True)
-    print(f"{args.out}: iteration {back['iteration']}, {back['frames']:.3e} frames, "
-          f"{Path(args.out).stat().st_size / 2**20:.2f} MiB")
+    if args.out_dir is None:
+        if len(args.checkpoint) != 1:
+            ap.error("several checkpoints need --out-dir")
+        ship(Path(args.checkpoint[0]), Path(args.out or shipped_policy_path()), args.note)
+        return
+    if args.out is not None:
+        ap.error("--out and --out-dir exclude each other")
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for c in args.checkpoint:
+        it = torch.load(c, weights_only=True, map_location="cpu")["iteration"]
+        ship(Path(c), out_dir / f"{args.prefix}_it{it}.pt", args.note)
 
 
 if __name__ == "__main__":

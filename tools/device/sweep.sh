@@ -90,6 +90,18 @@ sed -i 's/,$//' /tmp/sweep/equal.txt
 if [ "${FULL:-0}" = 1 ]; then src=/tmp/sweep_resume; pre=full; else src=/tmp/sweep_pack; pre=checkpoints; fi
 [ "${PACK:-equal}" = latest ] && { src=/tmp/sweep_latest; pre=full; }  # full, each run's latest
 python tools/device/pack.py "$src" "$OUT" "$pre" >> $L 2>&1
+# TAIL=<n>: each run's last n kept checkpoints too, stripped (<experiment>_it<N>.pt, about 2.2 MiB
+# each), as tail_a.tar, ...: one checkpoint's success swings between kept iterations (README), so
+# a row is the mean of its last few. Give it PACK_S (about 2 s a checkpoint on top of the 40).
+if [ "${TAIL:-0}" -gt 0 ]; then
+  rm -rf /tmp/sweep_tail && mkdir -p /tmp/sweep_tail
+  for e in $EXPS; do
+    cs=$(ls /tmp/sweep/$e/checkpoint_it*.pt 2> /dev/null | sort | tail -$TAIL)
+    [ -n "$cs" ] && python tools/ship_policy.py $cs --out-dir /tmp/sweep_tail --prefix $e \
+      --note "sweep: $e, $NENV worlds, seed $SEED, commit ${SIGLONA_COMMIT:-?}" >> $L 2>&1
+  done
+  python tools/device/pack.py /tmp/sweep_tail "$OUT" tail >> $L 2>&1
+fi
 python - "$OUT/metrics.jsonl" $EXPS <<'EOF' 2>> $L
 import json, sys
 from pathlib import Path
