@@ -17,9 +17,9 @@ from siglona.evaluation import shipped_policy_path
 from siglona.ppo import load_checkpoint, save_checkpoint
 
 
-def ship(src: Path, out: Path, note: str) -> None:
-    """Write ``src``'s actor, critic, counters and metadata (with ``note``) to ``out``."""
-    state = load_checkpoint(src, map_location="cpu")
+def ship(src: Path, state: dict, out: Path, note: str) -> None:
+    """Write the actor, critic, counters and metadata (with ``note``) of ``state``, the
+    checkpoint loaded from ``src``, to ``out``."""
     if "config" not in state.get("meta", {}):
         raise ValueError(f"{src} holds no training config (meta.config)")
     keep = {k: state[k] for k in ("actor", "critic", "iteration", "frames", "lr", "meta")}
@@ -41,15 +41,16 @@ def main():
     if args.out_dir is None:
         if len(args.checkpoint) != 1:
             ap.error("several checkpoints need --out-dir")
-        ship(Path(args.checkpoint[0]), Path(args.out or shipped_policy_path()), args.note)
+        src = Path(args.checkpoint[0])
+        ship(src, load_checkpoint(src, map_location="cpu"), Path(args.out or shipped_policy_path()), args.note)
         return
     if args.out is not None:
         ap.error("--out and --out-dir exclude each other")
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    for c in args.checkpoint:
-        it = torch.load(c, weights_only=True, map_location="cpu")["iteration"]
-        ship(Path(c), out_dir / f"{args.prefix}_it{it}.pt", args.note)
+    for c in map(Path, args.checkpoint):
+        state = load_checkpoint(c, map_location="cpu")
+        ship(c, state, out_dir / f"{args.prefix}_it{state['iteration']}.pt", args.note)
 
 
 if __name__ == "__main__":
