@@ -68,6 +68,11 @@ class EvalConfig:
     # steps per checkpoint (3 runs of 300), likely too few to earn back a compile for every new env,
     # and every table 1 so far was measured with the eager step.
     compile_task: bool = False
+    # Rows of one training run (run name and seed) evaluated at several checkpoints also get a
+    # row of their mean: per object, the mean of the checkpoints' means and the std across them.
+    # One checkpoint's success can swing by tens of points between kept iterations at small
+    # budgets, so that row is the one to compare between runs.
+    average_checkpoints: bool = True
 
     def __post_init__(self):
         if self.runs <= 0 or self.trials <= 0:
@@ -119,6 +124,21 @@ def summarize(successes: dict[str, np.ndarray]) -> dict[str, dict]:
     for name, s in successes.items():
         rates = 100.0 * np.asarray(s, dtype=float).mean(axis=1)  # [runs]
         out[name] = {"runs": rates.tolist(), "mean": float(rates.mean()), "std": float(rates.std())}
+    return out
+
+
+def average_checkpoints(rows: dict[str, dict[str, dict]], groups: dict[str, list[str]]) -> dict[str, dict]:
+    """One row per group of two or more rows (``{group name: [row names]}``): per object, the mean
+    of the rows' means, the population std across those means, and the rows' run values pooled."""
+    out = {}
+    for group, names in groups.items():
+        if len(names) < 2:
+            continue
+        objects = [o for o in rows[names[0]] if all(o in rows[n] for n in names)]
+        means = {o: np.array([rows[n][o]["mean"] for n in names], dtype=float) for o in objects}
+        out[group] = {o: {"mean": float(m.mean()), "std": float(m.std()),
+                          "runs": [r for n in names for r in rows[n][o]["runs"]], "checkpoints": len(names)}
+                      for o, m in means.items()}
     return out
 
 
@@ -224,6 +244,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
     ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
     from .config import from_dict, to_container
+    from .ppo import load_checkpoint
     from .runner import _resolve_device, apply_matmul_precision
 
     run_dir = Path(run_dir)
@@ -239,6 +260,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     side = ecfg.runs if ecfg.parallel_runs else 1  # runs in one rollout
     per_world = trial_layout(n_obj, ecfg.trials, side)
     rows: dict[str, dict] = {}
+    groups: dict[str, list[str]] = {}  # run name and seed -> its rows
     try:
         from tqdm.auto import tqdm
     except ImportError:  # pragma: no cover
@@ -256,15 +278,24 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
                     succ[o].append(s[k, i].numpy())
             if bar is not None:
                 bar.update(side)
-        name = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
+        run = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
+        iteration = load_checkpoint(ckpt, map_location="cpu").get("iteration")
+        name = run if iteration is None else f"{run} it{iteration}"
         if name in rows:
             name = f"{name} [{ckpt}]"
         rows[name] = summarize({o: np.stack(v) for o, v in succ.items()})
+        groups.setdefault(run, []).append(name)
         del env
     if bar is not None:
         bar.close()
+    if ecfg.average_checkpoints:
+        for run, row in average_checkpoints(rows, groups).items():
+            rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
     paper = {k: v for k, v in PAPER_TABLE1.items()} if objects == list(TABLE1_OBJECTS) else None
     table = format_table(rows, objects, paper)
+    if any("checkpoints" in next(iter(r.values()), {}) for r in rows.values()):
+        table += ("\n\nRows \"mean of N checkpoints\": per object the mean of those checkpoints' means, "
+                  "± the std across them (not across runs).")
     print(f"\nsuccess % over {ecfg.runs} x {ecfg.trials} trials per object, perception={cfg.perception.mode}\n")
     print(table)
     (run_dir / "table.md").write_text(table + "\n")

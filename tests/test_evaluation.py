@@ -7,7 +7,8 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from siglona.evaluation import PAPER_TABLE1, TABLE1_OBJECTS, format_table, run_trials, summarize, trial_layout
+from siglona.evaluation import (PAPER_TABLE1, TABLE1_OBJECTS, average_checkpoints, format_table, run_trials,
+                                summarize, trial_layout)
 
 
 class Scripted(EnvBase):
@@ -91,6 +92,23 @@ def test_summary_mean_and_std():
     r = summarize(s)["a"]
     assert r["runs"] == [50.0, 25.0, 75.0]
     assert r["mean"] == pytest.approx(50.0) and r["std"] == pytest.approx(np.std([50, 25, 75]))
+
+
+def test_average_of_checkpoints_of_one_run():
+    # Three checkpoints of one run (3 runs x 4 trials each) and a lone one of another: the first
+    # group gets a row whose mean is the mean of the checkpoints' means and whose std is the spread
+    # across them; a run with one checkpoint gets none.
+    rng = np.random.default_rng(3)
+    draws = {f"r{k}": {"a": rng.random((3, 4)) < p, "b": rng.random((3, 4)) < 0.5}
+             for k, p in enumerate((0.2, 0.5, 0.9, 0.4))}
+    rows = {n: summarize(d) for n, d in draws.items()}
+    avg = average_checkpoints(rows, {"run A": ["r0", "r1", "r2"], "run B": ["r3"]})
+    assert set(avg) == {"run A"}
+    for o in ("a", "b"):
+        per_ckpt = np.array([100.0 * draws[n][o].astype(np.float64).mean() for n in ("r0", "r1", "r2")])
+        assert avg["run A"][o]["mean"] == pytest.approx(per_ckpt.mean(), abs=1e-12)
+        assert avg["run A"][o]["std"] == pytest.approx(per_ckpt.std(), abs=1e-12)
+        assert avg["run A"][o]["checkpoints"] == 3 and len(avg["run A"][o]["runs"]) == 9
 
 
 def test_table_printer_fixture():
