@@ -261,6 +261,18 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
     for res in row.values():
         assert len(res["runs"]) == 1 and res["runs"][0] in (0.0, 50.0, 100.0)
     assert (tmp_path / "ev" / "table.md").is_file()
+    # the same checkpoint twice: two rows of one run (named by its iteration), equal for the one
+    # seed, and the row of their mean, equal to them with no spread between checkpoints
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        twice = compose("evaluate", overrides=overrides + [f"eval.controller={moved}", f"eval.checkpoints=[{ckpt},{ckpt}]"])
+    rows2 = evaluate(twice, tmp_path / "ev2")
+    first, second, mean = rows2
+    assert first.endswith(" it1") and second == f"{first} [{ckpt}]" and mean.endswith("mean of 2 checkpoints")
+    for o in ("cuboid", "sphere"):
+        assert rows2[first][o]["runs"] == rows2[second][o]["runs"] == row[o]["runs"]
+        assert rows2[mean][o]["mean"] == row[o]["mean"] and rows2[mean][o]["std"] == 0.0
+    assert "mean of those checkpoints' means" in (tmp_path / "ev2" / "table.md").read_text()
 
 
 @pytest.mark.needs_go2
