@@ -205,7 +205,7 @@ def load_policy_from_checkpoint(path: str | Path, env, device):
 def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     """The evaluation env of table 1 for ``ckpt`` (its training config, with the evaluation's
     perception, objects, seed and controller; no curriculum, no staggered starts) and its actor:
-    ``(env, policy, parts, train_cfg)``."""
+    ``(env, policy, state, train_cfg)`` (``state``: the checkpoint as loaded)."""
     from omegaconf import OmegaConf
 
     from .config import to_container
@@ -234,17 +234,16 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
             f"{ckpt} was trained with the controller {tcfg.task.controller}, which is not on this "
             "machine: pass eval.controller=<file> (or eval.controller=default for the shipped one)")
     env = make_siglona_env(tcfg, device)
-    policy, parts, train_cfg, _ = load_policy_from_checkpoint(ckpt, env, device)
+    policy, parts, train_cfg, state = load_policy_from_checkpoint(ckpt, env, device)
     for t in parts.make_primers() if parts.recurrent else []:
         env.append_transform(t)
-    return env, policy, parts, train_cfg
+    return env, policy, state, train_cfg
 
 
 def evaluate(cfg, run_dir: str | Path) -> dict:
     """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
     ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
     from .config import from_dict, to_container
-    from .ppo import load_checkpoint
     from .runner import _resolve_device, apply_matmul_precision
 
     run_dir = Path(run_dir)
@@ -267,7 +266,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
         tqdm = None
     bar = tqdm(total=len(ecfg.checkpoints) * ecfg.runs, unit="run") if tqdm else None
     for ckpt in checkpoints:
-        env, policy, _, train_cfg = trial_env(ckpt, cfg, ecfg, device, side * n_obj * ecfg.trials)
+        env, policy, state, train_cfg = trial_env(ckpt, cfg, ecfg, device, side * n_obj * ecfg.trials)
         max_steps = env.base_env.max_steps
         succ = {o: [] for o in objects}
         for r in range(0, ecfg.runs, side):
@@ -279,21 +278,20 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
             if bar is not None:
                 bar.update(side)
         run = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
-        iteration = load_checkpoint(ckpt, map_location="cpu").get("iteration")
-        name = run if iteration is None else f"{run} it{iteration}"
+        name = f"{run} it{state['iteration']}" if "iteration" in state else run
         if name in rows:
             name = f"{name} [{ckpt}]"
         rows[name] = summarize({o: np.stack(v) for o, v in succ.items()})
         groups.setdefault(run, []).append(name)
-        del env
+        del env, state
     if bar is not None:
         bar.close()
-    if ecfg.average_checkpoints:
-        for run, row in average_checkpoints(rows, groups).items():
-            rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
+    averaged = average_checkpoints(rows, groups) if ecfg.average_checkpoints else {}
+    for run, row in averaged.items():
+        rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
     paper = {k: v for k, v in PAPER_TABLE1.items()} if objects == list(TABLE1_OBJECTS) else None
     table = format_table(rows, objects, paper)
-    if any("checkpoints" in next(iter(r.values()), {}) for r in rows.values()):
+    if averaged:
         table += ("\n\nRows \"mean of N checkpoints\": per object the mean of those checkpoints' means, "
                   "± the std across them (not across runs).")
     print(f"\nsuccess % over {ecfg.runs} x {ecfg.trials} trials per object, perception={cfg.perception.mode}\n")
