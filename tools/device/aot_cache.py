@@ -39,7 +39,7 @@ def _envs(controller: str):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / ".gpu/aot/warpcache.tar.xz"))
-    ap.add_argument("--controller", default=str(ROOT / ".devrun/untrained_controller.pt"))
+    ap.add_argument("--controller", default="default")
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     args = ap.parse_args()
