@@ -10,21 +10,24 @@ last=$(ls -d "$root"/.gpu/p*/wheels 2> /dev/null | sort -V | tail -1)
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform any -d "$last" "mujoco-menagerie>=2026.10" tqdm
 ls "$last" | grep -i "menagerie\|tqdm"
-# Which of pyproject.toml's dependencies neither the staged wheels nor the GPU image (torch, numpy,
+# Fails naming those of pyproject.toml's dependencies that neither the staged wheels nor the GPU image (torch, numpy,
 # absl-py, etils, cloudpickle; see ../shared/gpu/README.md) provide. wandb, matplotlib and moviepy
 # are imported only when a run asks for them (logger.backends=[wandb], the table's PNG, videos).
 python3 - "$root" <<'PY'
-import re, sys, tomllib
+import sys, tomllib
 from pathlib import Path
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name, parse_wheel_filename
 root = Path(sys.argv[1])
-norm = lambda s: re.sub(r"[-_.]+", "-", s).lower()
 deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
-names = {norm(re.match(r"[A-Za-z0-9_.\-]+", d).group()) for d in deps}
-staged = {norm(w.name.split("-")[0]) for w in root.glob(".gpu/p*/wheels/*.whl")}
-staged |= {norm(n.read_text().split("-")[0]) for n in root.glob(".gpu/p*/warp.name")}
+names = {canonicalize_name(Requirement(d).name) for d in deps}
+wheels = [w.name for w in root.glob(".gpu/p*/wheels/*.whl")]
+wheels += [n.read_text().strip() for n in root.glob(".gpu/p*/warp.name")]  # warp, in pieces
+staged = {parse_wheel_filename(w)[0] for w in wheels}
 image = {"torch", "numpy", "absl-py", "etils", "cloudpickle"}
 lazy = {"wandb", "matplotlib", "moviepy"}
 missing = sorted(names - staged - image - lazy)
-print("every required dependency is staged or in the image" if not missing
-      else f"NOT staged and not in the GPU image: {', '.join(missing)}")
+if missing:
+    sys.exit(f"NOT staged and not in the GPU image: {', '.join(missing)}")
+print("every required dependency is staged or in the image")
 PY
