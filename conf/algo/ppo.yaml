@@ -26,5 +26,5 @@ compile: null       # torch.compile the loss (forward + backward) of each miniba
                     # (non-recurrent policies; 1.87x per SigLoMa PPO iteration on an H200), off on CPU
 compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
 compile_policy: false    # torch.compile the collector's policy call (torchrl Collector(compile_policy=))
-cudagraph_policy: false  # capture it as a CUDA graph (Collector(cudagraph_policy=); CUDA only)
-amp: null           # bf16: the update's loss forward under torch.autocast(bfloat16) (opt-in, not timed on a GPU yet)
+cudagraph_policy: false  # capture it as a CUDA graph (Collector(cudagraph_policy=); CUDA only; H100, 8192 worlds: collection 1.01x, PPO iteration 0.93x)
+amp: null           # bf16: the update's loss forward under torch.autocast(bfloat16) (opt-in; H100, 8192 worlds: PPO iteration 0.94x)

@@ -8,4 +8,6 @@ L=$OUT/log.txt
 el() { echo $(( $(date +%s) - T0 )); }
 filt() { grep --line-buffered -v "^Module .* load on device\|took .*ms"; }
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-  python -c "import torch, warp, mujoco_warp, torchrl; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'warp', warp.__version__)"; } >> $L 2>&1
+  python -c "import torch, warp, mujoco_warp, torchrl; print('torch', torch.__version__, 'torchrl', torchrl.__version__, 'warp', warp.__version__)"
+  # the host: a launch-bound step runs at the speed of one host core, so name it and its load
+  echo "host: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(nproc) cores, load $(cut -d' ' -f1-3 /proc/loadavg)"; } >> $L 2>&1
