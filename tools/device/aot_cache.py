@@ -9,6 +9,11 @@ artifacts go into one tarball; unpacked into WARP_CACHE_PATH on the GPU machine,
 without compiling. Kernels that only a CUDA code path creates still compile there.
 
     python tools/device/aot_cache.py --out .gpu/aot/warpcache.tar.xz
+
+Warp keys its cache by its own version and by each module's source, so the cache is of use there
+only if this machine runs the warp-lang and mujoco-warp that ``.gpu/p4`` stages for the GPU. The
+script refuses to build it otherwise; ``bash tools/device/aot_env.sh`` makes a venv with the staged
+versions (``/tmp/aotenv``), and ``/tmp/aotenv/bin/python tools/device/aot_cache.py`` builds it.
 """
 
 from __future__ import annotations
@@ -36,13 +41,42 @@ def _envs(controller: str):
         yield make_env(compose("config", ["+experiment=siglona", f"task.controller={controller}", *common]), "cpu")
 
 
+def staged_versions(p4: Path) -> dict[str, str]:
+    """The warp-lang and mujoco-warp versions of the wheels staged in ``p4`` (``.gpu/p4``)."""
+    found = {}
+    name = p4 / "warp.name"
+    if name.is_file():  # warp_lang-<version>-py3-none-<platform>.whl
+        found["warp-lang"] = name.read_text().strip().split("-")[1]
+    for whl in sorted((p4 / "wheels").glob("mujoco_warp-*.whl")):
+        found["mujoco-warp"] = whl.name.split("-")[1]
+    return found
+
+
+def check_versions(p4: Path) -> None:
+    """Stop, naming both versions, if this machine's warp-lang or mujoco-warp is not the staged one."""
+    from importlib.metadata import version
+
+    staged = staged_versions(p4)
+    if not staged:
+        raise SystemExit(f"{p4}: no staged warp or mujoco-warp wheel; run ../shared/gpu/stage-wheels.sh first "
+                         "(or pass --staged '' to build for this machine's versions)")
+    wrong = [f"{pkg} {version(pkg)} here, {v} staged" for pkg, v in staged.items() if version(pkg) != v]
+    if wrong:
+        raise SystemExit("the kernel cache would not match the GPU machine's packages (" + "; ".join(wrong)
+                         + "): run `bash tools/device/aot_env.sh` and build with /tmp/aotenv/bin/python")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / ".gpu/aot/warpcache.tar.xz"))
     ap.add_argument("--controller", default="default")
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--staged", default=str(ROOT / ".gpu/p4"),
+                    help="the staged wheels whose versions the cache must match ('' to skip the check)")
     args = ap.parse_args()
+    if args.staged:
+        check_versions(Path(args.staged))
 
     import warp as wp
 
