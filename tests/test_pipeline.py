@@ -135,6 +135,19 @@ def test_compiled_task_step_and_reset_equal_eager():
         outs.append(env.rollout(15, break_when_any_done=False))
         if comp == "true":  # no fallback to eager
             assert all(f.compiled is not None for f in fns)
+            # compiled for fixed shapes (dynamic=False), yet a reset of any number of worlds
+            # reuses the graphs: the maths runs over every world, masked, so a varying count of
+            # done worlds costs no recompile (one per step would stall a GPU collector)
+            from torch._dynamo.utils import counters
+
+            graphs = counters["stats"]["unique_graphs"]
+            assert graphs > 0
+            td = outs[-1][:, -1]["next"].exclude("done", "terminated", "truncated")
+            for k in (1, 3, 4):
+                mask = (torch.arange(4) < k).view(4, 1)
+                env.reset(td.clone().set("_reset", mask))
+                td = env.rand_step(td)["next"].exclude("done", "terminated", "truncated")
+            assert counters["stats"]["unique_graphs"] == graphs
     eager, compiled = outs
     assert eager["next", "reward"].abs().sum() > 0
     assert eager["next", "done"][:, :-1].any()  # worlds reset inside the rollout
