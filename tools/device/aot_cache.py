@@ -11,7 +11,7 @@ without compiling. Kernels that only a CUDA code path creates still compile ther
     python tools/device/aot_cache.py --out .gpu/aot/warpcache.tar.xz
 
 Warp keys its cache by its own version and by each module's source, so the cache is of use there
-only if this machine runs the warp-lang and mujoco-warp that ``.gpu/p4`` stages for the GPU. The
+only if this machine runs the warp-lang, mujoco-warp and mujoco that ``.gpu/p4`` stages for the GPU. The
 script refuses to build it otherwise; ``bash tools/device/aot_env.sh`` makes a venv with the staged
 versions (``/tmp/aotenv``), and ``/tmp/aotenv/bin/python tools/device/aot_cache.py`` builds it.
 """
@@ -42,18 +42,18 @@ def _envs(controller: str):
 
 
 def staged_versions(p4: Path) -> dict[str, str]:
-    """The warp-lang and mujoco-warp versions of the wheels staged in ``p4`` (``.gpu/p4``)."""
-    found = {}
-    name = p4 / "warp.name"
-    if name.is_file():  # warp_lang-<version>-py3-none-<platform>.whl
-        found["warp-lang"] = name.read_text().strip().split("-")[1]
-    for whl in sorted((p4 / "wheels").glob("mujoco_warp-*.whl")):
-        found["mujoco-warp"] = whl.name.split("-")[1]
-    return found
+    """The warp-lang, mujoco-warp and mujoco versions of the wheels staged in ``p4`` (``.gpu/p4``)."""
+    from packaging.utils import parse_wheel_filename
+
+    names = [w.name for w in (p4 / "wheels").glob("*.whl")]
+    if (p4 / "warp.name").is_file():  # warp's wheel travels in pieces; this file names it
+        names.append((p4 / "warp.name").read_text().strip())
+    wanted = {"warp-lang", "mujoco-warp", "mujoco"}
+    return {str(n): str(v) for n, v, *_ in map(parse_wheel_filename, names) if n in wanted}
 
 
 def check_versions(p4: Path) -> None:
-    """Stop, naming both versions, if this machine's warp-lang or mujoco-warp is not the staged one."""
+    """Stop, naming both versions, if this machine's warp-lang, mujoco-warp or mujoco is not the staged one."""
     from importlib.metadata import version
 
     staged = staged_versions(p4)
@@ -74,7 +74,12 @@ def main():
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--staged", default=str(ROOT / ".gpu/p4"),
                     help="the staged wheels whose versions the cache must match ('' to skip the check)")
+    ap.add_argument("--print-staged", action="store_true",
+                    help="print the staged versions as pip requirements and stop (for aot_env.sh)")
     args = ap.parse_args()
+    if args.print_staged:
+        print(" ".join(f"{k}=={v}" for k, v in sorted(staged_versions(Path(args.staged)).items())))
+        return
     if args.staged:
         check_versions(Path(args.staged))
 

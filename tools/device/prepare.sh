@@ -4,7 +4,7 @@
 # then stage_extra.sh), the Go2 model and the scanned objects (.menagerie, .objects), Warp's CUDA
 # kernel cache built with the staged warp-lang / mujoco-warp (aot_env.sh, aot_cache.py) into
 # .gpu/p1/warpcache.tar.xz, and the older trees of REFS (default 41bd091) for speed_options.sh's
-# "@.ab/<commit>" sets. About 4 minutes from nothing.
+# "@.ab/<commit>" sets. 151 s from a new clone (twentieth session).
 #   bash tools/device/prepare.sh
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
