@@ -140,6 +140,7 @@ def make_siglona_env(cfg, device: str, controller=None):
     ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
     env.sync_free_reset = sync_free_reset(cfg)
+    env.compile_reset_merge = lcfg.compile_reset  # the merge of a partial reset, compiled with the rest of it
     return env
 
 

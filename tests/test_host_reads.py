@@ -76,6 +76,21 @@ def test_sync_free_reset_gives_torchrl_rollouts_without_host_reads(mode):
     assert set(got.keys(True, True)) == set(ref.keys(True, True))
     for key in ref.keys(True, True):
         assert torch.equal(got[key], ref[key]), key
+    # the merge compiled (ResetMerge; task.compile_reset sets it) on either path: the same rollouts
+    for on in ("false", "true"):
+        env = make_siglona_env(_cfg(extra + [f"env.sync_free_reset={on}"]), "cpu")
+        env.compile_reset_merge = True
+        got = _rollout(env, 12)
+        assert env._reset_merge.fn.compiled is not None
+        for key in ref.keys(True, True):
+            assert torch.equal(got[key], ref[key]), (on, key)
+        if on == "true":
+            td = env.reset()
+            td.set("action", env.action_spec.zero())
+            with HostReads() as reads:
+                for _ in range(6):
+                    _, td = env.step_and_maybe_reset(td)
+            assert reads.found == [], reads.report()
     # the reads: TorchRL's partial reset reads the device; the sync-free one reads nothing
     td = free.reset()
     td.set("action", free.action_spec.zero())

@@ -133,20 +133,24 @@ def test_compiled_task_step_and_reset_equal_eager():
         env.set_seed(5)
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))
-        if comp == "true":  # no fallback to eager
+        assert env.compile_reset_merge is (comp == "true")
+        if comp == "true":  # no fallback to eager (the reset merge included)
             assert all(f.compiled is not None for f in fns)
+            assert env._reset_merge is not None and env._reset_merge.fn.compiled is not None
             # compiled for fixed shapes (dynamic=False), yet a reset of any number of worlds
             # reuses the graphs: the maths runs over every world, masked, so a varying count of
             # done worlds costs no recompile (one per step would stall a GPU collector)
             from torch._dynamo.utils import counters
 
-            graphs = counters["stats"]["unique_graphs"]
-            assert graphs > 0
             td = outs[-1][:, -1]["next"].exclude("done", "terminated", "truncated")
-            for k in (1, 3, 4):
+            graphs = None
+            for k in (2, 1, 3, 4):
                 mask = (torch.arange(4) < k).view(4, 1)
                 env.reset(td.clone().set("_reset", mask))
                 td = env.rand_step(td)["next"].exclude("done", "terminated", "truncated")
+                if graphs is None:  # these keys differ from the rollout's: the merge's one new graph
+                    graphs = counters["stats"]["unique_graphs"]
+                    assert graphs > 0
             assert counters["stats"]["unique_graphs"] == graphs
     eager, compiled = outs
     assert eager["next", "reward"].abs().sum() > 0
@@ -170,6 +174,51 @@ def test_compiled_task_step_and_reset_equal_eager():
         fallback = env.rollout(15, break_when_any_done=False)
     assert env.base_env._after_physics.compiled is None
     torch.testing.assert_close(fallback["next", "reward"], eager["next", "reward"])
+
+
+def test_reset_merge_equals_tensordicts_where():
+    # ResetMerge (the compiled merge of a partial reset) against tensordict's where, which
+    # TorchRL's partial reset calls: nested keys, keys on one side only (zero where missing), bool
+    # and long leaves; a leaf it cannot take (another batch shape) falls back to tensordict's where
+    from tensordict import TensorDict
+
+    from siglona.envs.batched import ResetMerge
+
+    g = torch.Generator().manual_seed(0)
+    n = 6
+    reset = torch.tensor([True, False, False, True, True, False])
+
+    def step_data():
+        return TensorDict({"obs": torch.randn(n, 3, generator=g), "flag": torch.rand(n, 1, generator=g) > 0.5,
+                           "count": torch.randint(0, 9, (n,), generator=g),
+                           ("nest", "a"): torch.randn(n, 2, 2, generator=g), "action": torch.randn(n, 4, generator=g)},
+                          batch_size=[n])
+
+    def reset_data():
+        return TensorDict({"obs": torch.randn(n, 3, generator=g), "flag": torch.zeros(n, 1, dtype=torch.bool),
+                           "count": torch.randint(0, 9, (n,), generator=g),
+                           ("nest", "a"): torch.randn(n, 2, 2, generator=g), ("nest", "b"): torch.randn(n, generator=g),
+                           "fresh": torch.randint(1, 5, (n, 2), generator=g)}, batch_size=[n])
+
+    merge = ResetMerge()
+    for _ in range(2):  # the second call reuses the cached key split and the compiled graph
+        old, new = step_data(), reset_data()
+        ref = old.clone().where(~reset, other=new, pad=0)
+        got = merge(old, new, reset)
+        assert got is old
+        assert set(got.keys(True, True)) == set(ref.keys(True, True))
+        for key in ref.keys(True, True):
+            assert got[key].dtype == ref[key].dtype, key
+            assert torch.equal(got[key], ref[key]), key
+        assert (got["action"][reset] == 0).all() and torch.equal(got["fresh"][~reset], torch.zeros(3, 2, dtype=torch.long))
+    assert merge.fn.compiled is not None
+    odd = step_data()
+    odd.batch_size = []
+    odd.set("scalar", torch.ones(()))  # no batch dim: tensordict's where, which raises as it does there
+    with pytest.raises(RuntimeError):
+        odd.clone().where(~reset, other=reset_data(), pad=0)
+    with pytest.raises(RuntimeError):
+        merge(odd, reset_data(), reset)
 
 
 def test_sigma_compile_default_follows_the_device():

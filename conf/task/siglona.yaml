@@ -12,7 +12,7 @@ controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
 compile: null             # torch.compile the task's torch code after the physics of each step; null: on for CUDA
 compile_mode: null        # its torch.compile mode (null: default; reduce-overhead: CUDA graphs where inductor records them)
-compile_reset: false      # the reset's maths compiled too: object and targets, camera, Go2 state and fields, first observation (opt-in, untimed on a GPU)
+compile_reset: false      # the reset's maths compiled too: object and targets, camera, Go2 state and fields, first observation, and TorchRL's merge of the reset into the step's data (opt-in, untimed on a GPU)
 objects:
   names: [cuboid, sphere, cylinder, box, basket]
   variants: 32

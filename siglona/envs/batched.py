@@ -4,8 +4,65 @@ partial resets without host reads (``SyncFreeReset``)."""
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
 from torchrl.envs import EnvBase
+
+
+def _where_merge(keep, both_old, both_new, only_old, only_new):
+    """``torch.where`` of each leaf pair on ``keep`` [N] (True: the step's value), with zero for
+    a leaf that only one side has (TorchRL's ``pad=0``)."""
+    def cond(x):
+        return keep.view(keep.shape + (1,) * (x.ndim - keep.ndim))
+
+    zero = lambda x: torch.zeros((), dtype=x.dtype, device=x.device)  # noqa: E731
+    return ([torch.where(cond(o), o, n) for o, n in zip(both_old, both_new)],
+            [torch.where(cond(o), o, zero(o)) for o in only_old],
+            [torch.where(cond(n), zero(n), n) for n in only_new])
+
+
+class ResetMerge:
+    """What TorchRL's partial reset does last, ``tensordict.where(~reset, other=tensordict_reset,
+    out=tensordict, pad=0)`` (the reset worlds take the reset's values, a key that only one side
+    has is zero where it is missing), as one compiled function over the flat leaves.
+
+    The eager merge is one ``torch.where`` per key through tensordict's Python (and a scalar
+    host-to-device copy per key that only one side has): about 80 ops per reset for the SigLoMa
+    env. Compiled with ``torch.compile(dynamic=False)`` (inductor's default mode, so that the
+    results are fresh tensors, never CUDA-graph buffers that the next call overwrites); its graph
+    is reused while the keys, shapes and dtypes stay the same. A leaf that is not a plain tensor,
+    or a batch shape other than the mask's, takes tensordict's own merge.
+    """
+
+    def __init__(self):
+        from ..config import CompiledOrEager
+
+        self.fn = CompiledOrEager(_where_merge, "task.compile_reset", "reset merge")
+        self._split = {}
+
+    def __call__(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase, reset: torch.Tensor):
+        keys_old = tuple(tensordict.keys(include_nested=True, leaves_only=True))
+        keys_new = tuple(tensordict_reset.keys(include_nested=True, leaves_only=True))
+        split = self._split.get((keys_old, keys_new))
+        if split is None:
+            in_new, in_old = set(keys_new), set(keys_old)
+            split = ([k for k in keys_new if k in in_old], [k for k in keys_old if k not in in_new],
+                     [k for k in keys_new if k not in in_old])
+            self._split[(keys_old, keys_new)] = split
+        both, only_old, only_new = split
+        olds = [tensordict.get(k) for k in both]
+        news = [tensordict_reset.get(k) for k in both]
+        old_only = [tensordict.get(k) for k in only_old]
+        new_only = [tensordict_reset.get(k) for k in only_new]
+        n = tuple(reset.shape)
+        if not all(type(t) is torch.Tensor and tuple(t.shape[:len(n)]) == n
+                   for t in (*olds, *news, *old_only, *new_only)):
+            return tensordict.where(~reset, other=tensordict_reset, out=tensordict, pad=0, update_batch_size=True)
+        outs = self.fn(~reset, olds, news, old_only, new_only)
+        for keys, vals in zip((both, only_old, only_new), outs):
+            for k, v in zip(keys, vals):
+                tensordict.set(k, v)
+        return tensordict
 
 
 class SyncFreeReset:
@@ -24,9 +81,24 @@ class SyncFreeReset:
     """
 
     sync_free_reset: bool = False
+    # The merge of a partial reset into the step's data through ``ResetMerge`` (one compiled
+    # function) instead of tensordict's per-key ``where``, on either path; the SigLoMa pipeline sets
+    # it with ``task.compile_reset``.
+    compile_reset_merge: bool = False
+    _reset_merge: ResetMerge | None = None
+
+    def _flat_reset(self) -> bool:
+        return self._simple_done and list(self.reset_keys) == ["_reset"]
 
     def _sync_free(self) -> bool:
-        return bool(self.sync_free_reset) and self._simple_done and list(self.reset_keys) == ["_reset"]
+        return bool(self.sync_free_reset) and self._flat_reset()
+
+    def _merge_reset(self, tensordict, tensordict_reset, reset):
+        if not self.compile_reset_merge:
+            return tensordict.where(~reset, other=tensordict_reset, out=tensordict, pad=0, update_batch_size=True)
+        if self._reset_merge is None:
+            self._reset_merge = ResetMerge()
+        return self._reset_merge(tensordict, tensordict_reset, reset)
 
     def any_done(self, tensordict) -> bool:
         done = tensordict.get("done", None)
@@ -36,12 +108,24 @@ class SyncFreeReset:
         return True
 
     def _reset_proc_data(self, tensordict, tensordict_reset):
-        if not self._sync_free() or tensordict is None or "_reset" not in tensordict.keys():
+        if tensordict is None or "_reset" not in tensordict.keys() or not self._flat_reset():
             return super()._reset_proc_data(tensordict, tensordict_reset)
+        if self._sync_free():
+            self._complete_done(self.full_done_spec, tensordict_reset)
+            reset = tensordict.pop("_reset").reshape(tensordict.shape)
+            return self._merge_reset(tensordict, tensordict_reset.exclude("_reset"), reset)
+        if not self.compile_reset_merge:
+            return super()._reset_proc_data(tensordict, tensordict_reset)
+        # TorchRL's own partial reset (its checks, which read the device, and its full-reset
+        # branch), with the merge through ResetMerge
         self._complete_done(self.full_done_spec, tensordict_reset)
-        reset = tensordict.pop("_reset").reshape(tensordict.shape)
-        tensordict.where(~reset, other=tensordict_reset, out=tensordict, pad=0, update_batch_size=True)
-        return tensordict
+        self._reset_check_done(tensordict, tensordict_reset)
+        reset = tensordict.pop("_reset")
+        node_reset = tensordict_reset.exclude("_reset")
+        if reset.all():
+            tensordict.update(node_reset, update_batch_size=True)
+            return tensordict
+        return self._merge_reset(tensordict, node_reset, reset.reshape(tensordict.shape))
 
 
 class BatchedEnv(SyncFreeReset, EnvBase):

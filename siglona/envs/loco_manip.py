@@ -108,8 +108,9 @@ class LocoManipConfig:
     compile_mode: str | None = None
     # torch.compile the reset's torch code the same way (with compile_mode): the object placement
     # and task targets, the camera mount, the Go2's standing state and model fields, and the first
-    # observation; the random draws and the physics reset stay eager, in the eager order. Opt-in:
-    # not yet timed on a GPU.
+    # observation; the random draws and the physics reset stay eager, in the eager order. The
+    # SigLoMa pipeline compiles TorchRL's merge of the reset into the step's data with it
+    # (``SyncFreeReset.compile_reset_merge``). Opt-in: not yet timed on a GPU.
     compile_reset: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
