@@ -127,7 +127,7 @@ def test_compiled_task_step_and_reset_equal_eager():
         env = _env("sim50", [f"task.compile={comp}", f"task.compile_reset={comp}", "task.episode_s=0.2"],
                    stagger=True)
         b = env.base_env
-        fns = (b._after_physics, b._apply_object, b._place_camera, b._reset_observe)
+        fns = (b._after_physics, b._reset_task, b._place_camera, b._reset_observe)
         for fn in fns:
             assert isinstance(fn, CompiledOrEager) is (comp == "true")
         env.set_seed(5)

@@ -88,10 +88,15 @@ class ActiveSamplingCurriculum:
 
     def sample_modes(self, n: int, gen: torch.Generator) -> torch.Tensor:
         """Init mode per env (INIT_UNIFORM / INIT_NEAR / INIT_REPLAY); replay needs a stored failure."""
+        u = torch.rand(n, device=self.device, generator=gen) if self.cfg.enabled else None
+        return self.modes_from(u, n)
+
+    def modes_from(self, u: torch.Tensor | None, n: int) -> torch.Tensor:
+        """``sample_modes`` from its uniform draw ``u`` [n] (None when the curriculum is off: it
+        draws nothing then)."""
         if not self.cfg.enabled:
             return torch.full((n,), INIT_UNIFORM, dtype=torch.long, device=self.device)
         p_near, p_fail = (p.to(self.device) for p in self.probabilities())
-        u = torch.rand(n, device=self.device, generator=gen)
         mode = torch.full((n,), INIT_UNIFORM, dtype=torch.long, device=self.device)
         mode = torch.where(u < p_near, INIT_NEAR, mode)
         replay = (u >= p_near) & (u < p_near + p_fail) & (self.count > 0)
@@ -99,8 +104,12 @@ class ActiveSamplingCurriculum:
 
     def sample_replay(self, n: int, gen: torch.Generator) -> torch.Tensor:
         """n stored failed initial states, uniformly among those held (rows of zeros if none)."""
+        return self.replay_from(torch.rand(n, device=self.device, generator=gen))
+
+    def replay_from(self, u: torch.Tensor) -> torch.Tensor:
+        """``sample_replay`` from its uniform draw ``u`` [n]."""
         held = self.count.clamp(max=self.cfg.replay_size).clamp_min(1)
-        idx = (torch.rand(n, device=self.device, generator=gen) * held).long().clamp(max=self.cfg.replay_size - 1)
+        idx = (u * held).long().clamp(max=self.cfg.replay_size - 1)
         return self.store[idx]
 
     def state_dict(self) -> dict:

@@ -193,8 +193,8 @@ class LocoManipEnv(BatchedEnv):
                 go2.compile_reset(cfg.compile_mode)
             self._place_camera = CompiledOrEager(self._place_camera_eager, "task.compile_reset",
                                                  "camera placement", cfg.compile_mode)
-            self._apply_object = CompiledOrEager(self._apply_object_eager, "task.compile_reset",
-                                                 "object placement", cfg.compile_mode)
+            self._reset_task = CompiledOrEager(self._reset_task_eager, "task.compile_reset",
+                                               "task reset", cfg.compile_mode)
             self._reset_observe = CompiledOrEager(self._reset_observe_eager, "task.compile_reset",
                                                   "reset observation", cfg.compile_mode)
 
@@ -263,23 +263,32 @@ class LocoManipEnv(BatchedEnv):
         return torch.randn(*shape, device=self.device, generator=self.gen)
 
     # -- episode initialisation ----------------------------------------------------------------
-    def _sample_uniform_state(self) -> torch.Tensor:
+    def _reset_draws(self) -> dict[str, torch.Tensor]:
+        """The uniform draws of a reset before the robot's: init mode (when the curriculum is on),
+        then the uniform start (release, object, x, y, yaw, up axis), the replayed failure and the
+        near-optimal robot pose. All [N] but ``near_xy`` [N, 2]."""
+        n = self.cfg.num_envs
+        names = (["mode"] if self.asc.cfg.enabled else []) + ["release", "object", "x", "y", "yaw", "up", "replay",
+                                                             "near_t", "near_yaw"]
+        d = {k: self._rand(n) for k in names}
+        d["near_xy"] = self._rand(n, 2)
+        return d
+
+    def _uniform_state(self, d: dict, fixed_objects: torch.Tensor | None) -> torch.Tensor:
         """Uniform initial state: robot at the origin facing +x, object 1-3 m ahead, +-1 m aside."""
         n, sp = self.cfg.num_envs, self.cfg.spawn
-        release = self._rand(n) < sp.release_prob
-        obj = self.bank.sample(release, self.gen)
-        if self.fixed_objects is not None:  # evaluation: one object per env, chosen by the caller
-            obj = self.fixed_objects
-        x = sp.ahead[0] + (sp.ahead[1] - sp.ahead[0]) * self._rand(n)
-        y = sp.aside[0] + (sp.aside[1] - sp.aside[0]) * self._rand(n)
-        yaw = (2 * self._rand(n) - 1) * math.pi
-        up = self.bank.sample_up_axis(obj, self.gen)
+        obj = self.bank.sample_from(d["release"] < sp.release_prob, d["object"])
+        if fixed_objects is not None:  # evaluation: one object per env, chosen by the caller
+            obj = fixed_objects
+        x = sp.ahead[0] + (sp.ahead[1] - sp.ahead[0]) * d["x"]
+        y = sp.aside[0] + (sp.aside[1] - sp.aside[0]) * d["y"]
+        yaw = (2 * d["yaw"] - 1) * math.pi
+        up = self.bank.up_axis_from(obj, d["up"])
         zero = torch.zeros(n, device=self.device)
         return torch.stack([obj.float(), x, y, yaw, up.float(), zero, zero, zero], -1)
 
-    def _apply_object_eager(self, state: torch.Tensor, mask: torch.Tensor) -> None:
-        """Place the objects of ``state`` and compute the task targets (for the envs in ``mask``);
-        compiled as ``self._apply_object`` when ``task.compile_reset`` is on."""
+    def _apply_object(self, state: torch.Tensor, mask: torch.Tensor) -> None:
+        """Place the objects of ``state`` and compute the task targets (for the envs in ``mask``)."""
         obj = state[:, 0].long()
         rot = self.bank.resting_rotation(obj, state[:, 4].long(), state[:, 3])
         ext = self.bank.extents[obj]
@@ -299,17 +308,44 @@ class LocoManipEnv(BatchedEnv):
         self.yaw_opt.copy_(torch.where(mask, tgt.yaw, self.yaw_opt))
         self.pitch_opt.copy_(torch.where(mask, tgt.pitch, self.pitch_opt))
 
-    _apply_object = _apply_object_eager
-
-    def _near_robot_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def _near_robot_pose(self, d: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """A robot pose whose EE lies near the hint -> optimal segment, facing the approach."""
-        n, sp = self.cfg.num_envs, self.cfg.spawn
-        t = self._rand(n).unsqueeze(-1)
+        sp = self.cfg.spawn
+        t = d["near_t"].unsqueeze(-1)
         ee = self.p_hint + t * (self.p_opt - self.p_hint)
-        yaw = self.yaw_opt + sp.near_yaw_noise * (2 * self._rand(n) - 1)
+        yaw = self.yaw_opt + sp.near_yaw_noise * (2 * d["near_yaw"] - 1)
         fwd = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
-        xy = ee[:, :2] - self.gripper_b[:, 0:1] * fwd + sp.near_xy_noise * (2 * self._rand(n, 2) - 1)
+        xy = ee[:, :2] - self.gripper_b[:, 0:1] * fwd + sp.near_xy_noise * (2 * d["near_xy"] - 1)
         return xy, yaw
+
+    def _reset_task_eager(self, mask: torch.Tensor, d: dict, fixed_objects: torch.Tensor | None):
+        """Everything of a reset before the robot's, from the draws ``d`` of ``_reset_draws``: the
+        initial state by the curriculum's mode (uniform, replayed failure, near-optimal robot pose),
+        the objects and task targets, and the episode counters of the worlds in ``mask``. Returns
+        the robot's start ``(xy, yaw)``. Compiled as ``self._reset_task`` when
+        ``task.compile_reset`` is on."""
+        n = self.cfg.num_envs
+        mode = self.asc.modes_from(d.get("mode"), n)
+        state = self._uniform_state(d, fixed_objects)
+        state = torch.where((mode == INIT_REPLAY).unsqueeze(-1), self.asc.replay_from(d["replay"]), state)
+        self._apply_object(state, mask)
+        xy, yaw = state[:, 5:7], state[:, 7]
+        near_xy, near_yaw = self._near_robot_pose(d)
+        near = mode == INIT_NEAR
+        xy = torch.where(near.unsqueeze(-1), near_xy, xy)
+        yaw = torch.where(near, near_yaw, yaw)
+        state = torch.cat([state[:, :5], xy, yaw.unsqueeze(-1)], -1)
+        self.init_state.copy_(torch.where(mask.unsqueeze(-1), state, self.init_state))
+        self.init_mode.copy_(torch.where(mask, mode, self.init_mode))
+        m1 = mask.unsqueeze(-1)
+        self.last_action.masked_fill_(m1, 0.0)
+        self.ep_terms.masked_fill_(m1, 0.0)
+        self.hold.masked_fill_(mask, 0)
+        self.step_count.masked_fill_(mask, 0)
+        self.ep_limit.masked_fill_(mask & self.counted, self.max_steps)
+        return xy, yaw
+
+    _reset_task = _reset_task_eager
 
     def _randomize_camera(self, mask: torch.Tensor):
         cr, n = self.cfg.camera_randomization, self.cfg.num_envs
@@ -411,27 +447,9 @@ class LocoManipEnv(BatchedEnv):
             mask = tensordict.get("_reset").reshape(n)
         else:
             mask = torch.ones(n, dtype=torch.bool, device=dev)
-        mode = self.asc.sample_modes(n, self.gen)
-        state = self._sample_uniform_state()
-        replay = self.asc.sample_replay(n, self.gen)
-        state = torch.where((mode == INIT_REPLAY).unsqueeze(-1), replay, state)
-        self._apply_object(state, mask)
-        xy, yaw = state[:, 5:7], state[:, 7]
-        near_xy, near_yaw = self._near_robot_pose()
-        near = mode == INIT_NEAR
-        xy = torch.where(near.unsqueeze(-1), near_xy, xy)
-        yaw = torch.where(near, near_yaw, yaw)
-        state = torch.cat([state[:, :5], xy, yaw.unsqueeze(-1)], -1)
-        self.init_state.copy_(torch.where(mask.unsqueeze(-1), state, self.init_state))
-        self.init_mode.copy_(torch.where(mask, mode, self.init_mode))
+        xy, yaw = self._reset_task(mask, self._reset_draws(), self.fixed_objects)
         self.base.reset(mask, self.gen, xy, yaw)
         self._randomize_camera(mask)
-        m1 = mask.unsqueeze(-1)
-        self.last_action.masked_fill_(m1, 0.0)
-        self.ep_terms.masked_fill_(m1, 0.0)
-        self.hold.masked_fill_(mask, 0)
-        self.step_count.masked_fill_(mask, 0)
-        self.ep_limit.masked_fill_(mask & self.counted, self.max_steps)
         # drawn here (the eager observation drew it last, after the draw-free state)
         noise = self._randn(n, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
         obs = self._reset_observe(noise)

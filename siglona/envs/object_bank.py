@@ -89,15 +89,21 @@ class ObjectBank:
 
     def sample(self, release: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         """Object index per env: a container where ``release`` is True, a graspable elsewhere."""
-        n = release.shape[0]
-        u = torch.rand(n, device=self.device, generator=gen)
+        return self.sample_from(release, torch.rand(release.shape[0], device=self.device, generator=gen))
+
+    def sample_from(self, release: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``sample`` from its uniform draw ``u`` [N]."""
         c = self.containers[(u * len(self.containers)).long().clamp(max=len(self.containers) - 1)]
         g = self.graspables[(u * len(self.graspables)).long().clamp(max=len(self.graspables) - 1)]
         return torch.where(release, c, g)
 
     def sample_up_axis(self, obj: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         """Which object axis points up: random for graspables (if enabled), z for containers."""
-        up = (torch.rand(obj.shape[0], device=self.device, generator=gen) * 3).long().clamp(max=2)
+        return self.up_axis_from(obj, torch.rand(obj.shape[0], device=self.device, generator=gen))
+
+    def up_axis_from(self, obj: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``sample_up_axis`` from its uniform draw ``u`` [N]."""
+        up = (u * 3).long().clamp(max=2)
         if not self.cfg.random_up_axis:
             up = torch.full_like(up, 2)
         return torch.where(self.is_container[obj], torch.full_like(up, 2), up)
