@@ -49,3 +49,36 @@ def test_shipped_controller_stands_and_walks_for_10_s():
     assert (moved[:2] < 0.5).all(), moved      # standing still on a zero command
     assert (moved[2:] > 0.5 * 10 * 0.5).all(), moved  # at least half the commanded 0.5 m/s
     assert (env.robot.base_pos[:, 2] > 0.2).all()
+
+
+@pytest.mark.skipif(not shipped_controller_path().is_file(), reason="no controller shipped yet")
+@torch.no_grad()
+def test_compiled_controlled_go2_reset_equals_eager():
+    # ControlledGo2.compile_reset (task.compile_reset): the Go2's state and fields and the
+    # controller's first history through torch.compile, from the same draws, equal the eager reset;
+    # the worlds outside the mask keep their history
+    from siglona.config import CompiledOrEager
+    from siglona.envs.bases import ControlledGo2
+    from siglona.envs.go2 import RandomizationConfig
+    from siglona.envs.robot import RobotConfig
+    from siglona.envs.sim import SimConfig
+
+    bases = [ControlledGo2(RobotConfig(), SimConfig(nworld=4, device="cpu"), RandomizationConfig(),
+                           load_controller(shipped_controller_path())) for _ in range(2)]
+    bases[1].compile_reset()
+    mask = torch.tensor([True, False, True, True])
+    xy, yaw = torch.tensor([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.2], [0.3, 0.3]]), torch.tensor([0.1, 0.5, -2.0, 3.0])
+    for b in bases:
+        b.reset(torch.ones(4, dtype=torch.bool), torch.Generator().manual_seed(0), xy, yaw)
+        b.apply_commands(torch.tensor([[0.5, 0.0, 0.0, 0.0]]).expand(4, 4))
+        b.proprio.buffer[1] += 7.0  # a history that the partial reset must leave alone
+        b.reset(mask, torch.Generator().manual_seed(3), xy, yaw)
+    eager, compiled = bases
+    assert isinstance(compiled._refill, CompiledOrEager) and compiled._refill.compiled is not None
+    assert compiled.go2._standing_state.compiled is not None
+    torch.testing.assert_close(compiled.proprio.buffer, eager.proprio.buffer)
+    torch.testing.assert_close(compiled.go2.sim.qpos, eager.go2.sim.qpos)
+    assert torch.equal(compiled.last_joint_action[mask], torch.zeros(3, 12))
+    assert (eager.proprio.buffer[1] > 6.0).any()  # the world outside the mask kept its history
+    frames = eager.proprio.buffer[mask]  # a reset world's history: its first frame, five times
+    assert torch.equal(frames, frames[:, :1].expand_as(frames))

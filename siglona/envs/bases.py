@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from .go2 import Go2, InitConfig, ProprioConfig, ProprioHistory, RandomizationConfig
+from .go2 import PROPRIO_FRAME, Go2, InitConfig, ProprioConfig, ProprioHistory, RandomizationConfig
 from .robot import RobotConfig
 from .rotations import quat_from_euler_zyx, quat_rotate_inverse
 from .sim import SimConfig
@@ -24,8 +24,6 @@ class ControlledGo2:
 
     def __init__(self, robot: RobotConfig, sim: SimConfig, randomization: RandomizationConfig,
                  controller, min_gravity_z: float = -0.5):
-        from .go2 import PROPRIO_FRAME
-
         meta = controller.meta
         proprio = ProprioConfig(**meta["proprio"]) if "proprio" in meta else ProprioConfig()
         action_scale = float(meta.get("action_scale", 0.25))
@@ -54,10 +52,29 @@ class ControlledGo2:
     def reset(self, mask, gen, xy, yaw):
         self.noise_gen = gen
         self.go2.reset(mask, gen, origin_xy=xy, yaw=yaw)
+        u = None
+        if self.proprio.cfg.noise and gen is not None:  # the first frame's observation noise
+            u = torch.rand(self.num_envs, PROPRIO_FRAME, device=self.device, generator=gen)
+        self._refill(mask, u)
+
+    def _refill_eager(self, mask, u):
+        """The controller's history of the worlds in ``mask`` filled with their first frame (zero
+        commands and last action; ``u``: the uniform draw of its noise); the other worlds keep
+        theirs. Compiled as ``self._refill`` by ``compile_reset``."""
         self.last_joint_action.masked_fill_(mask.unsqueeze(-1), 0.0)
         zero = torch.zeros(self.num_envs, 4, device=self.device)
-        frame = self.proprio.frame(zero, self.last_joint_action, gen)
-        self.proprio.refill(frame, mask)  # the other worlds keep their history
+        frame = self.proprio.noise_from(self.proprio.clean_frame(zero, self.last_joint_action), u)
+        self.proprio.refill(frame, mask)
+
+    _refill = _refill_eager
+
+    def compile_reset(self, mode: str | None = None) -> None:
+        """The reset's computation after its draws through ``torch.compile`` (``task.compile_reset``):
+        the Go2's standing state and model fields, and the controller's first history."""
+        from ..config import CompiledOrEager
+
+        self.go2.compile_reset(mode)
+        self._refill = CompiledOrEager(self._refill_eager, "task.compile_reset", "controller history reset", mode)
 
     def apply_commands(self, cmd: torch.Tensor):
         frame = self.proprio.frame(cmd, self.last_joint_action, self.noise_gen)

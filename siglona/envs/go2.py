@@ -213,16 +213,17 @@ class Go2:
               yaw: torch.Tensor | None = None):
         """Reset the worlds in ``mask`` to a randomised standing state (and resample physics)."""
         n, dev, ic = self.num_envs, self.device, self.init_cfg
-        u_xy = self._uniform(-ic.xy_range, ic.xy_range, (n, 2), gen) if ic.xy_range > 0 else None
+        u_xy = self._rand((n, 2), gen) if ic.xy_range > 0 else None
         if yaw is None:
             yaw = self._uniform(-torch.pi, torch.pi, (n,), gen) if ic.random_yaw else torch.zeros(n, device=dev)
-        joint_scale = self._uniform(*ic.joint_scale, (n, 12), gen)
-        lin_vel = self._uniform(-ic.lin_vel, ic.lin_vel, (n, 3), gen)
-        ang_vel = self._uniform(-ic.ang_vel, ic.ang_vel, (n, 3), gen)
-        qpos, qvel = self._standing_state(origin_xy, u_xy, yaw, joint_scale, lin_vel, ang_vel)
+        u_joint, u_lin, u_ang = self._rand((n, 12), gen), self._rand((n, 3), gen), self._rand((n, 3), gen)
+        qpos, qvel = self._standing_state(origin_xy, u_xy, yaw, u_joint, u_lin, u_ang)
         ctrl = self.default_joint_pos.expand(n, 12)
         self.randomize(mask, gen)
         self.sim.reset(mask, qpos, qvel, ctrl)
+
+    def _rand(self, shape, gen: torch.Generator) -> torch.Tensor:
+        return torch.rand(shape, device=self.device, generator=gen)
 
     def compile_reset(self, mode: str | None = None) -> None:
         """Send the reset's computation after its draws (standing state, model fields) through
@@ -234,54 +235,59 @@ class Go2:
         self._model_fields = CompiledOrEager(self._model_fields_eager, "task.compile_reset",
                                              "Go2 model fields", mode)
 
-    def _standing_state_eager(self, origin_xy, u_xy, yaw, joint_scale, lin_vel, ang_vel):
-        """``(qpos, qvel)`` of the standing state from the reset's draws."""
+    def _standing_state_eager(self, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang):
+        """``(qpos, qvel)`` of the standing state from the reset's uniform draws in [0, 1) (``u_xy``
+        None: no xy offset), scaled to the ranges of ``init_cfg`` here."""
+        ic = self.init_cfg
         n = yaw.shape[0]
         qpos = self.sim.init_qpos.expand(n, -1).clone()
         if origin_xy is not None:
             qpos[:, 0:2] = origin_xy
         if u_xy is not None:
-            qpos[:, 0:2] += u_xy
+            qpos[:, 0:2] += -ic.xy_range + 2 * ic.xy_range * u_xy
         zero = torch.zeros_like(yaw)
         qpos[:, 3:7] = quat_from_euler_zyx(yaw, zero, zero)
         lo, hi = self.joint_limits.unbind(-1)
+        joint_scale = ic.joint_scale[0] + (ic.joint_scale[1] - ic.joint_scale[0]) * u_joint
         qpos[:, 7:19] = torch.minimum(torch.maximum(self.default_joint_pos * joint_scale, lo), hi)
         qvel = torch.zeros(n, self.mjm.nv, device=yaw.device)
-        qvel[:, 0:3] = lin_vel
-        qvel[:, 3:6] = ang_vel
+        qvel[:, 0:3] = -ic.lin_vel + 2 * ic.lin_vel * u_lin
+        qvel[:, 3:6] = -ic.ang_vel + 2 * ic.ang_vel * u_ang
         return qpos, qvel
 
     _standing_state = _standing_state_eager
 
-    def _model_fields_eager(self, mu, restitution, added_mass, com_shift):
-        """Per-world ``(friction, solref, mass, ipos)`` from the randomisation's draws (``None``:
-        the model's defaults)."""
+    def _model_fields_eager(self, mask, u):
+        """Per-world ``(friction, solref, mass, ipos)`` from the randomisation's uniform draws
+        ``u`` = (friction, restitution, added mass, COM shift), scaled to the ranges of
+        ``rand_cfg`` here (``None``: the model's defaults); keeps the friction and added mass of
+        the worlds in ``mask``."""
         fields = self.sim.default_model_fields
         friction = fields["geom_friction"].clone()
         solref = fields["geom_solref"].clone()
         mass = fields["body_mass"].clone()
         ipos = fields["body_ipos"].clone()
-        if mu is not None:
+        if u is not None:
+            rc = self.rand_cfg
+            (mu, restitution, dm, com) = (lo + (hi - lo) * x for (lo, hi), x in zip(
+                (rc.friction, rc.restitution, rc.added_mass, rc.com_shift), u))
+            self.friction.copy_(torch.where(mask, mu, self.friction))
+            self.added_mass.copy_(torch.where(mask, dm, self.added_mass))
             friction[:, self.contact_geoms, 0] = mu.unsqueeze(-1)
             solref[:, self.foot_geoms, 1] = restitution_to_damping_ratio(restitution).unsqueeze(-1)
-            mass[:, self.base_body] += added_mass
-            ipos[:, self.base_body] += com_shift
+            mass[:, self.base_body] += dm
+            ipos[:, self.base_body] += com
         return friction, solref, mass, ipos
 
     _model_fields = _model_fields_eager
 
     def randomize(self, mask: torch.Tensor, gen: torch.Generator):
         """Sample friction, restitution, base mass and COM for the worlds in ``mask``."""
-        rc, n = self.rand_cfg, self.num_envs
-        mu = restitution = dm = com = None
-        if rc.enabled:
-            mu = self._uniform(*rc.friction, (n,), gen)
-            restitution = self._uniform(*rc.restitution, (n,), gen)
-            dm = self._uniform(*rc.added_mass, (n,), gen)
-            com = self._uniform(*rc.com_shift, (n, 3), gen)
-            self.friction = torch.where(mask, mu, self.friction)
-            self.added_mass = torch.where(mask, dm, self.added_mass)
-        friction, solref, mass, ipos = self._model_fields(mu, restitution, dm, com)
+        n = self.num_envs
+        u = None
+        if self.rand_cfg.enabled:
+            u = (self._rand((n,), gen), self._rand((n,), gen), self._rand((n,), gen), self._rand((n, 3), gen))
+        friction, solref, mass, ipos = self._model_fields(mask, u)
         self.sim.randomize(mask, geom_friction=friction, geom_solref=solref, body_mass=mass,
                            body_ipos=ipos)
 
@@ -354,8 +360,13 @@ class ProprioHistory:
         """``frame`` plus uniform observation noise (unchanged when noise is off or ``gen`` is None)."""
         if not self.cfg.noise or gen is None:
             return frame
-        noise = 2 * torch.rand(frame.shape, device=frame.device, generator=gen) - 1
-        return frame + self.noise_scale * noise
+        return self.noise_from(frame, torch.rand(frame.shape, device=frame.device, generator=gen))
+
+    def noise_from(self, frame: torch.Tensor, u: torch.Tensor | None) -> torch.Tensor:
+        """``add_noise`` from its uniform draw ``u`` (shaped as ``frame``; None: no noise)."""
+        if u is None:
+            return frame
+        return frame + self.noise_scale * (2 * u - 1)
 
     def push(self, frame: torch.Tensor) -> torch.Tensor:
         """Append a frame for every world (oldest dropped); returns the flat history."""

@@ -188,9 +188,8 @@ class LocoManipEnv(BatchedEnv):
         self._after_physics = (CompiledOrEager(self._after_physics_eager, "task.compile", "task step", cfg.compile_mode)
                                if use_compile else self._after_physics_eager)
         if cfg.compile_reset:
-            go2 = getattr(self.base, "go2", None)
-            if go2 is not None:  # the simulated base: its standing state and model fields
-                go2.compile_reset(cfg.compile_mode)
+            if hasattr(self.base, "compile_reset"):  # the simulated base: state, model fields, controller history
+                self.base.compile_reset(cfg.compile_mode)
             self._place_camera = CompiledOrEager(self._place_camera_eager, "task.compile_reset",
                                                  "camera placement", cfg.compile_mode)
             self._reset_task = CompiledOrEager(self._reset_task_eager, "task.compile_reset",
