@@ -66,6 +66,7 @@ class HistoryConfig:
     long_len: int = 10
     long_stride: int = 10
     pad: str = "zero"
+    compile: bool = False  # HistoryStack(compile=): its step and reset through torch.compile (opt-in, not yet timed on a GPU)
 
 
 @dataclass
@@ -113,7 +114,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
             ts.append(_held_measurement_as_sigma())
     hc = pcfg.history
     ts.append(HistoryStack(short_len=hc.short_len, long_len=hc.long_len, long_stride=hc.long_stride,
-                           pad=hc.pad))
+                           pad=hc.pad, compile=bool(hc.compile)))
     ts.append(ExcludeTransform("points_c", "normals_c"))
     return ts
 

@@ -181,3 +181,32 @@ def test_clone_does_not_share_state():
     c._reset(TensorDict({}, [1]), td([5.0]))
     out = h(td([2.0]))
     np.testing.assert_array_equal(window_values(out["sigma_short"])[0], [1.0, 2.0])
+
+
+@pytest.mark.parametrize("mode", ["sliding", "strided"])
+def test_compiled_equals_eager_with_partial_resets(mode):
+    # compile=True: history_step / history_reset through torch.compile give the eager windows
+    # exactly (they only select and copy), and resets of 1, 2 or 3 of the worlds reuse the graphs
+    from torch._dynamo.utils import counters
+
+    kw = dict(short_len=3, long_len=3, long_stride=2, long_mode=mode, pad="first")
+    eager, comp = HistoryStack(**kw), HistoryStack(**kw, compile=True)
+    assert comp.compiled and not eager.compiled
+    g = torch.Generator().manual_seed(0)
+    first = torch.randn(4, 7, 3, generator=g)
+    outs = [h._reset(TensorDict({}, [4]), TensorDict({"sigma_points": first.clone()}, [4])) for h in (eager, comp)]
+    graphs = None
+    for c in range(1, 16):
+        x = TensorDict({"sigma_points": torch.randn(4, 7, 3, generator=g)}, [4])
+        pair = [h(x.clone()) for h in (eager, comp)]
+        if c % 4 == 0:  # a partial reset of c // 4 worlds
+            mask = torch.arange(4) < c // 4
+            r = TensorDict({"sigma_points": torch.randn(4, 7, 3, generator=g)}, [4])
+            pair = [h._reset(TensorDict({"_reset": mask.unsqueeze(-1)}, [4]), r.clone()) for h in (eager, comp)]
+            if graphs is None:
+                graphs = counters["stats"]["unique_graphs"]
+        for key in ("sigma_short", "sigma_long"):
+            assert torch.equal(pair[1][key], pair[0][key]), (c, key)
+    assert counters["stats"]["unique_graphs"] == graphs  # no recompile for another count
+    comp.compiled = False
+    assert not comp.compiled

@@ -124,8 +124,8 @@ def test_compiled_task_step_and_reset_equal_eager():
         LocoManipConfig(compile_mode="fast")
     outs = []
     for comp in ("false", "true"):
-        env = _env("sim50", [f"task.compile={comp}", f"task.compile_reset={comp}", "task.episode_s=0.2"],
-                   stagger=True)
+        env = _env("sim50", [f"task.compile={comp}", f"task.compile_reset={comp}", "task.episode_s=0.2",
+                             f"perception.history.compile={comp}"], stagger=True)
         b = env.base_env
         fns = (b._after_physics, b._reset_task, b._place_camera, b._reset_observe)
         for fn in fns:
@@ -134,6 +134,7 @@ def test_compiled_task_step_and_reset_equal_eager():
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))
         assert env.compile_reset_merge is (comp == "true")
+        assert env.transform[-2].compiled is (comp == "true")  # HistoryStack
         if comp == "true":  # no fallback to eager (the reset merge included)
             assert all(f.compiled is not None for f in fns)
             assert env._reset_merge is not None and env._reset_merge.fn.compiled is not None

@@ -27,3 +27,4 @@ history:
   long_len: 10
   long_stride: 10
   pad: zero
+  compile: false   # torch.compile the history's step and reset (opt-in, not yet timed on a GPU)

@@ -12,7 +12,67 @@ from torchrl.data import Composite, Unbounded
 
 from siglona.transforms._stateful import PerceptionTransform
 
-__all__ = ["HistoryStack"]
+__all__ = ["HistoryStack", "history_step", "history_reset"]
+
+
+def _window(ring, first, head, off, count, ring_len: int, pad_first: bool):
+    """Frames ``off`` steps ago (offsets oldest first) from ``ring`` [R, *B, F] -> ``[*B, len, F]``,
+    padded where the offset precedes the reset (``count`` [*B] steps since it)."""
+    idx = torch.remainder(head - off, ring_len)
+    win = ring.index_select(0, idx).movedim(0, -2)  # [*B, len, F]
+    ok = off <= count.unsqueeze(-1)  # [*B, len]
+    pad = (first if pad_first else torch.zeros_like(first)).unsqueeze(-2)
+    return torch.where(ok.unsqueeze(-1), win, pad)
+
+
+def _outputs(rings, firsts, longs, head, count, short_off, long_off, ring_len, strided, pad_first):
+    outs = []
+    for i, (ring, first) in enumerate(zip(rings, firsts)):
+        short = _window(ring, first, head, short_off, count, ring_len, pad_first)
+        long = longs[i].clone() if strided else _window(ring, first, head, long_off, count, ring_len, pad_first)
+        outs.append((short, long))
+    return outs
+
+
+def history_step(rings, firsts, longs, count, head, frames, short_off, long_off,
+                 ring_len: int, long_stride: int, strided: bool, pad_first: bool):
+    """One step of :class:`HistoryStack` on tensors only (``HistoryStack(compile=True)`` compiles
+    it). ``rings`` (one ``[R, *B, F]`` per in_key) take the new ``frames`` in place at the next
+    slot; returns ``(outputs, longs, count, head)``, with ``outputs`` one ``(short, long)`` window
+    pair per in_key and ``longs`` the strided long windows (empty in sliding mode)."""
+    head = torch.remainder(head + 1, ring_len)
+    count = count + 1
+    new_longs = []
+    for i, (ring, f) in enumerate(zip(rings, frames)):
+        ring.index_copy_(0, head.view(1), f.unsqueeze(0))
+        if strided:
+            shift = (torch.remainder(count, long_stride) == (1 % long_stride))[..., None, None]
+            long, cur = longs[i], f.unsqueeze(-2)
+            new_longs.append(torch.where(shift, torch.cat([long[..., 1:, :], cur], -2),
+                                         torch.cat([long[..., :-1, :], cur], -2)))
+    return _outputs(rings, firsts, new_longs, head, count, short_off, long_off, ring_len, strided, pad_first), \
+        new_longs, count, head
+
+
+def history_reset(rings, firsts, longs, count, head, frames, mask, short_off, long_off,
+                  ring_len: int, strided: bool, pad_first: bool):
+    """The partial reset of :class:`HistoryStack` on tensors only: the worlds in ``mask`` restart
+    from ``frames`` (the current slot of ``rings`` is overwritten in place for them); returns
+    ``(outputs, firsts, longs, count)`` as :func:`history_step`."""
+    m = mask.unsqueeze(-1)
+    count = torch.where(mask, torch.zeros_like(count), count)
+    new_firsts, new_longs = [], []
+    for i, (ring, first, f) in enumerate(zip(rings, firsts, frames)):
+        slot = head.view(1)
+        ring.index_copy_(0, slot, torch.where(m, f, ring.index_select(0, slot).squeeze(0)).unsqueeze(0))
+        new_firsts.append(torch.where(m, f, first))
+        if strided:
+            long = longs[i]
+            fresh = (f if pad_first else torch.zeros_like(f)).unsqueeze(-2).expand(long.shape).clone()
+            fresh[..., -1, :] = f
+            new_longs.append(torch.where(m.unsqueeze(-1), fresh, long))
+    return _outputs(rings, new_firsts, new_longs, head, count, short_off, long_off, ring_len, strided, pad_first), \
+        new_firsts, new_longs, count
 
 
 class HistoryStack(PerceptionTransform):
@@ -38,6 +98,11 @@ class HistoryStack(PerceptionTransform):
 
     Entries that would precede the reset (negative counters) are padding: zeros
     (``pad="zero"``, default) or the reset frame ``f(0)`` (``pad="first"``).
+
+    ``compile=True`` runs the step and the partial reset (:func:`history_step`,
+    :func:`history_reset`) through ``torch.compile``: their index and select ops become a few
+    fused kernels, and a reset of any number of worlds reuses the graph (settable later as
+    ``compiled``).
 
     Reads ``in_keys`` (default ``["sigma_points"]``), any trailing shape, flattened over the
     dims after the tensordict's batch dims. Writes, for each in_key, two ``out_keys``
@@ -67,6 +132,7 @@ class HistoryStack(PerceptionTransform):
         pad: str = "zero",
         long_mode: str = "sliding",
         reset_key: NestedKey | None = None,
+        compile: bool = False,
     ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(out_keys) != 2 * len(in_keys) or not in_keys:
@@ -87,11 +153,15 @@ class HistoryStack(PerceptionTransform):
             self.ring_len = max(self.short_len, (self.long_len - 1) * self.long_stride + 1)
         else:
             self.ring_len = self.short_len
-        self._head = 0
+        self._head: torch.Tensor | None = None  # 0-d long: the ring slot of the current frame
         self.count: torch.Tensor | None = None  # [*B] steps since reset
         self._ring: dict = {}  # in_key -> [ring_len, *B, F]
         self._first: dict = {}  # in_key -> [*B, F]
         self._long: dict = {}  # in_key -> [*B, long_len, F] (strided mode)
+        self.compiled = compile
+
+    _pure_step = staticmethod(history_step)  # what ``compiled`` sends through torch.compile
+    _pure_reset = staticmethod(history_reset)
 
     def _frames(self, td):
         nb = td.batch_dims
@@ -102,7 +172,7 @@ class HistoryStack(PerceptionTransform):
         return out
 
     def _allocate(self, frames, batch, device):
-        self._head = 0
+        self._head = torch.zeros((), dtype=torch.long, device=device)
         self.count = torch.zeros(batch, dtype=torch.long, device=device)
         self._short_off = torch.arange(self.short_len - 1, -1, -1, device=device)
         self._long_off = torch.arange(self.long_len - 1, -1, -1, device=device) * self.long_stride
@@ -122,23 +192,19 @@ class HistoryStack(PerceptionTransform):
     def _pad_value(self, first):
         return first if self.pad == "first" else torch.zeros_like(first)
 
-    def _window(self, key, off):
-        """Frames ``off`` steps ago (a device tensor of offsets, oldest first) -> ``[*B, len, F]``."""
-        ring = self._ring[key]
-        idx = torch.remainder(self._head - off, self.ring_len)  # no host->device copy
-        win = ring.index_select(0, idx)  # [len, *B, F]
-        win = win.movedim(0, -2)  # [*B, len, F]
-        ok = off <= self.count.unsqueeze(-1)  # [*B, len]
-        pad = self._pad_value(self._first[key]).unsqueeze(-2)
-        return torch.where(ok.unsqueeze(-1), win, pad)
+    def _state(self):
+        keys = self.in_keys
+        longs = [self._long[k] for k in keys] if self.long_mode == "strided" else []
+        return [self._ring[k] for k in keys], [self._first[k] for k in keys], longs
 
-    def _write(self, td):
-        for i, key in enumerate(self.in_keys):
-            td.set(self.out_keys[2 * i], self._window(key, self._short_off))
-            if self.long_mode == "sliding":
-                td.set(self.out_keys[2 * i + 1], self._window(key, self._long_off))
-            else:
-                td.set(self.out_keys[2 * i + 1], self._long[key].clone())
+    def _write(self, td, outs=None):
+        if outs is None:
+            rings, firsts, longs = self._state()
+            outs = _outputs(rings, firsts, longs, self._head, self.count, self._short_off, self._long_off,
+                            self.ring_len, self.long_mode == "strided", self.pad == "first")
+        for i, (short, long) in enumerate(outs):
+            td.set(self.out_keys[2 * i], short)
+            td.set(self.out_keys[2 * i + 1], long)
         return td
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -147,19 +213,12 @@ class HistoryStack(PerceptionTransform):
         if not self._state_matches(batch, device):
             self._allocate(frames, batch, device)
             return self._write(next_tensordict)
-        self._head = (self._head + 1) % self.ring_len
-        self.count = self.count + 1
-        if self.long_mode == "strided":
-            shift = (torch.remainder(self.count, self.long_stride) == (1 % self.long_stride))[..., None, None]
-        for key, f in zip(self.in_keys, frames):
-            self._ring[key][self._head] = f
-            if self.long_mode == "strided":
-                long = self._long[key]
-                cur = f.unsqueeze(-2)
-                shifted = torch.cat([long[..., 1:, :], cur], -2)
-                kept = torch.cat([long[..., :-1, :], cur], -2)
-                self._long[key] = torch.where(shift, shifted, kept)
-        return self._write(next_tensordict)
+        rings, firsts, longs = self._state()
+        outs, longs, self.count, self._head = self._step_fn(
+            rings, firsts, longs, self.count, self._head, frames, self._short_off, self._long_off,
+            self.ring_len, self.long_stride, self.long_mode == "strided", self.pad == "first")
+        self._long = dict(zip(self.in_keys, longs))
+        return self._write(next_tensordict, outs)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         frames = self._frames(tensordict_reset)
@@ -168,17 +227,13 @@ class HistoryStack(PerceptionTransform):
             self._allocate(frames, batch, device)
             return self._write(tensordict_reset)
         mask = self._get_reset_mask(tensordict, batch, device)
-        m = mask.unsqueeze(-1)
-        self.count = torch.where(mask, torch.zeros_like(self.count), self.count)
-        for key, f in zip(self.in_keys, frames):
-            ring = self._ring[key]
-            ring[self._head] = torch.where(m, f, ring[self._head])
-            self._first[key] = torch.where(m, f, self._first[key])
-            if self.long_mode == "strided":
-                fresh = self._pad_value(f).unsqueeze(-2).expand(self._long[key].shape).clone()
-                fresh[..., -1, :] = f
-                self._long[key] = torch.where(m.unsqueeze(-1), fresh, self._long[key])
-        return self._write(tensordict_reset)
+        rings, firsts, longs = self._state()
+        outs, firsts, longs, self.count = self._reset_fn(
+            rings, firsts, longs, self.count, self._head, frames, mask, self._short_off, self._long_off,
+            self.ring_len, self.long_mode == "strided", self.pad == "first")
+        self._first = dict(zip(self.in_keys, firsts))
+        self._long = dict(zip(self.in_keys, longs))
+        return self._write(tensordict_reset, outs)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape
