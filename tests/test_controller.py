@@ -56,7 +56,7 @@ def test_shipped_controller_stands_and_walks_for_10_s():
 def test_compiled_controlled_go2_reset_equals_eager():
     # ControlledGo2.compile_reset (task.compile_reset): the Go2's state and fields and the
     # controller's first history through torch.compile, from the same draws, equal the eager reset;
-    # the worlds outside the mask keep their history
+    # the worlds outside the mask keep their history. Then compile_controller's step.
     from siglona.config import CompiledOrEager
     from siglona.envs.bases import ControlledGo2
     from siglona.envs.go2 import RandomizationConfig
@@ -66,6 +66,7 @@ def test_compiled_controlled_go2_reset_equals_eager():
     bases = [ControlledGo2(RobotConfig(), SimConfig(nworld=4, device="cpu"), RandomizationConfig(),
                            load_controller(shipped_controller_path())) for _ in range(2)]
     bases[1].compile_reset()
+    bases[1].compile_controller()
     mask = torch.tensor([True, False, True, True])
     xy, yaw = torch.tensor([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.2], [0.3, 0.3]]), torch.tensor([0.1, 0.5, -2.0, 3.0])
     for b in bases:
@@ -76,9 +77,18 @@ def test_compiled_controlled_go2_reset_equals_eager():
     eager, compiled = bases
     assert isinstance(compiled._refill, CompiledOrEager) and compiled._refill.compiled is not None
     assert compiled.go2._standing_state.compiled is not None
+    assert isinstance(compiled._command, CompiledOrEager) and compiled._command.compiled is not None
     torch.testing.assert_close(compiled.proprio.buffer, eager.proprio.buffer)
     torch.testing.assert_close(compiled.go2.sim.qpos, eager.go2.sim.qpos)
     assert torch.equal(compiled.last_joint_action[mask], torch.zeros(3, 12))
     assert (eager.proprio.buffer[1] > 6.0).any()  # the world outside the mask kept its history
     frames = eager.proprio.buffer[mask]  # a reset world's history: its first frame, five times
     assert torch.equal(frames, frames[:, :1].expand_as(frames))
+    for b in bases:  # the compiled controller step (task.compile_controller): same targets, same physics
+        b.noise_gen = torch.Generator().manual_seed(4)
+        for _ in range(3):
+            b.apply_commands(torch.tensor([[0.3, 0.1, -0.2, 0.1]]).expand(4, 4))
+    torch.testing.assert_close(compiled.go2.sim.ctrl, eager.go2.sim.ctrl)
+    torch.testing.assert_close(compiled.last_joint_action, eager.last_joint_action)
+    torch.testing.assert_close(compiled.go2.sim.qpos, eager.go2.sim.qpos)
+    assert eager.last_joint_action.abs().sum() > 0

@@ -77,11 +77,29 @@ class ControlledGo2:
         self._refill = CompiledOrEager(self._refill_eager, "task.compile_reset", "controller history reset", mode)
 
     def apply_commands(self, cmd: torch.Tensor):
-        frame = self.proprio.frame(cmd, self.last_joint_action, self.noise_gen)
-        obs = self.proprio.push(frame)
-        action = self.controller(obs)
-        self.go2.apply_action(action)
+        u = None
+        if self.proprio.cfg.noise and self.noise_gen is not None:  # the frame's observation noise
+            u = torch.rand(self.num_envs, PROPRIO_FRAME, device=self.device, generator=self.noise_gen)
+        self._command(cmd, u)
+        self.go2.sim.step()
+
+    def _command_eager(self, cmd: torch.Tensor, u: torch.Tensor | None) -> None:
+        """The controller's step before the physics: its observation frame from ``cmd`` (``u``: the
+        uniform draw of its noise), the history, the controller, the joint targets. Compiled as
+        ``self._command`` by ``compile_controller``."""
+        frame = self.proprio.noise_from(self.proprio.clean_frame(cmd, self.last_joint_action), u)
+        action = self.controller(self.proprio.push(frame))
+        self.go2.set_targets(action)
         self.last_joint_action.copy_(action)
+
+    _command = _command_eager
+
+    def compile_controller(self, mode: str | None = None) -> None:
+        """The controller's step before the physics (``_command_eager``) through ``torch.compile``
+        (``task.compile_controller``); the noise draw and the Warp physics stay eager."""
+        from ..config import CompiledOrEager
+
+        self._command = CompiledOrEager(self._command_eager, "task.compile_controller", "controller step", mode)
 
     def fell(self) -> torch.Tensor:
         base_contact = self.go2.contacts()["base"]

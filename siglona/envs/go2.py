@@ -197,8 +197,12 @@ class Go2:
     # -- control -------------------------------------------------------------------------------
     def apply_action(self, action: torch.Tensor):
         """Joint position targets = default + action_scale * action, then one control step."""
-        self.sim.ctrl.copy_(self.default_joint_pos + self.action_scale * action)
+        self.set_targets(action)
         self.sim.step()
+
+    def set_targets(self, action: torch.Tensor):
+        """Joint position targets = default + action_scale * action (no physics step)."""
+        self.sim.ctrl.copy_(self.default_joint_pos + self.action_scale * action)
 
     def diverged(self) -> torch.Tensor:
         bad = self.sim.diverged()

@@ -112,6 +112,10 @@ class LocoManipConfig:
     # SigLoMa pipeline compiles TorchRL's merge of the reset into the step's data with it
     # (``SyncFreeReset.compile_reset_merge``). Opt-in: not yet timed on a GPU.
     compile_reset: bool = False
+    # torch.compile the low-level controller's step before the physics (its observation frame and
+    # history, the controller, the joint targets; the noise draw and the physics stay eager), with
+    # compile_mode. Opt-in: not yet timed on a GPU. A TorchScript controller falls back to eager.
+    compile_controller: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -137,6 +141,8 @@ class LocoManipConfig:
             raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
         if self.compile_reset not in (True, False):
             raise ValueError(f"task.compile_reset must be true or false, got {self.compile_reset!r}")
+        if self.compile_controller not in (True, False):
+            raise ValueError(f"task.compile_controller must be true or false, got {self.compile_controller!r}")
         if self.compile_mode not in TORCH_COMPILE_MODES:
             raise ValueError(f"task.compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
 
@@ -187,6 +193,8 @@ class LocoManipEnv(BatchedEnv):
         use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
         self._after_physics = (CompiledOrEager(self._after_physics_eager, "task.compile", "task step", cfg.compile_mode)
                                if use_compile else self._after_physics_eager)
+        if cfg.compile_controller and hasattr(self.base, "compile_controller"):
+            self.base.compile_controller(cfg.compile_mode)
         if cfg.compile_reset:
             if hasattr(self.base, "compile_reset"):  # the simulated base: state, model fields, controller history
                 self.base.compile_reset(cfg.compile_mode)
