@@ -137,6 +137,18 @@ def test_compiled_step_equals_eager():
         for s in range(steps):
             torch.testing.assert_close(compiled[s]["sigma_points"], eager[s]["sigma_points"], rtol=1e-5, atol=1e-6)
     assert not BlindSpotDrift().compiled
+    # the partial reset too (blind_spot_reset): resets of different worlds after steps 3 and 6
+    mask3 = np.zeros(B, dtype=bool)
+    mask3[0] = True
+    reset_at = {3: (mask3, pts[0], VALID[0], T[3]), 6: (~mask3, pts[1], VALID[1], T[6])}
+    eager, e_resets = run_sequence(BlindSpotDrift(sigma=0.04, d_max=0.05, seed=3), pts, VALID, T, reset_at)
+    tf = BlindSpotDrift(sigma=0.04, d_max=0.05, seed=3, compile=True)
+    compiled, c_resets = run_sequence(tf, pts, VALID, T, reset_at)
+    for s in range(steps):
+        torch.testing.assert_close(compiled[s]["sigma_points"], eager[s]["sigma_points"], rtol=1e-5, atol=1e-6)
+    for s in reset_at:
+        torch.testing.assert_close(c_resets[s]["sigma_points"], e_resets[s]["sigma_points"], rtol=1e-5, atol=1e-6)
+    assert tf._reset_fn is not BlindSpotDrift._pure_reset
 
 
 def test_drift_statistics_and_fresh_start_after_recovery():

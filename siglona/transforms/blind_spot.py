@@ -12,7 +12,7 @@ from torchrl.data import Categorical, Composite
 from siglona.transforms._geometry import relative_pose, transform_points
 from siglona.transforms._stateful import PerceptionTransform
 
-__all__ = ["BlindSpotDrift", "blind_spot_step"]
+__all__ = ["BlindSpotDrift", "blind_spot_reset", "blind_spot_step"]
 
 
 def blind_spot_step(pts, valid, T, memory, drift, seen, prev_T, noise, sigma: float, d_max: float):
@@ -31,6 +31,26 @@ def blind_spot_step(pts, valid, T, memory, drift, seen, prev_T, noise, sigma: fl
     out = torch.where(v, pts, torch.where(now_seen[..., None, None], memory + drift.unsqueeze(-2),
                                           torch.zeros_like(pts)))
     return out, memory, drift, now_seen, T.clone()
+
+
+def _fresh_state(pts, valid, T):
+    memory = torch.where(valid[..., None, None], pts, torch.zeros_like(pts))
+    drift = torch.zeros(pts.shape[:-2] + (3,), dtype=pts.dtype, device=pts.device)
+    return memory, drift, valid.clone(), T.clone()
+
+
+def blind_spot_reset(pts, valid, T, mask, memory, drift, seen, prev_T):
+    """The partial reset of the blind-spot memory on tensors only (``BlindSpotDrift(compile=True)``
+    compiles it): the worlds in ``mask`` restart from the reset's input (memory = input where
+    valid, drift 0), the others keep their state and output their last output again (memory +
+    drift). Returns ``(out, memory, drift, seen, prev_T)``."""
+    f_memory, f_drift, f_seen, f_T = _fresh_state(pts, valid, T)
+    memory = torch.where(mask[..., None, None], f_memory, memory)
+    drift = torch.where(mask[..., None], f_drift, drift)
+    seen = torch.where(mask, f_seen, seen)
+    prev_T = torch.where(mask[..., None, None], f_T, prev_T)
+    out = torch.where(seen[..., None, None], memory + drift.unsqueeze(-2), torch.zeros_like(pts))
+    return out, memory, drift, seen, prev_T
 
 
 class BlindSpotDrift(PerceptionTransform):
@@ -90,6 +110,7 @@ class BlindSpotDrift(PerceptionTransform):
     """
 
     _pure_step = staticmethod(blind_spot_step)  # what ``compiled`` sends through torch.compile
+    _pure_reset = staticmethod(blind_spot_reset)
 
     def __init__(
         self,
@@ -126,11 +147,6 @@ class BlindSpotDrift(PerceptionTransform):
         T = self._get_input(td, self.in_keys[2])
         return pts, valid.reshape(pts.shape[:-2]), T
 
-    def _fresh(self, pts, valid, T):
-        memory = torch.where(valid[..., None, None], pts, torch.zeros_like(pts))
-        drift = torch.zeros(pts.shape[:-2] + (3,), dtype=pts.dtype, device=pts.device)
-        return memory, drift, valid.clone(), T.clone()
-
     def _write(self, td, out, valid):
         td.set(self.out_keys[0], out)
         if self.blind_key is not None:
@@ -143,7 +159,7 @@ class BlindSpotDrift(PerceptionTransform):
         pts, valid, T = self._read(next_tensordict)
         batch, device = pts.shape[:-2], pts.device
         if not self._state_matches(batch, device):
-            self.memory, self.drift, self.seen, self.prev_T = self._fresh(pts, valid, T)
+            self.memory, self.drift, self.seen, self.prev_T = _fresh_state(pts, valid, T)
             self._mark_state(batch, device)
             return self._write(next_tensordict, self.memory.clone(), valid)
         noise = None
@@ -156,21 +172,14 @@ class BlindSpotDrift(PerceptionTransform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         pts, valid, T = self._read(tensordict_reset)
         batch, device = pts.shape[:-2], pts.device
-        memory, drift, seen, prev_T = self._fresh(pts, valid, T)
-        if self._state_matches(batch, device):
-            m = self._get_reset_mask(tensordict, batch, device)
-            self.memory = torch.where(m[..., None, None], memory, self.memory)
-            self.drift = torch.where(m[..., None], drift, self.drift)
-            self.seen = torch.where(m, seen, self.seen)
-            self.prev_T = torch.where(m[..., None, None], prev_T, self.prev_T)
-        else:
-            self.memory, self.drift, self.seen, self.prev_T = memory, drift, seen, prev_T
+        if not self._state_matches(batch, device):
+            self.memory, self.drift, self.seen, self.prev_T = _fresh_state(pts, valid, T)
             self._mark_state(batch, device)
-        # reset envs: memory = input (or 0), drift 0; the others keep their state and output
-        # their last output again (memory + drift, with drift = 0 where the input is valid)
-        out = torch.where(
-            self.seen[..., None, None], self.memory + self.drift.unsqueeze(-2), torch.zeros_like(pts)
-        )
+            out = torch.where(self.seen[..., None, None], self.memory + self.drift.unsqueeze(-2), torch.zeros_like(pts))
+            return self._write(tensordict_reset, out, valid)
+        m = self._get_reset_mask(tensordict, batch, device)
+        out, self.memory, self.drift, self.seen, self.prev_T = self._reset_fn(
+            pts, valid, T, m, self.memory, self.drift, self.seen, self.prev_T)
         return self._write(tensordict_reset, out, valid)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
