@@ -221,10 +221,10 @@ class Go2:
         if yaw is None:
             yaw = self._uniform(-torch.pi, torch.pi, (n,), gen) if ic.random_yaw else torch.zeros(n, device=dev)
         u_joint, u_lin, u_ang = self._rand((n, 12), gen), self._rand((n, 3), gen), self._rand((n, 3), gen)
-        qpos, qvel = self._standing_state(origin_xy, u_xy, yaw, u_joint, u_lin, u_ang)
-        ctrl = self.default_joint_pos.expand(n, 12)
         self.randomize(mask, gen)
-        self.sim.reset(mask, qpos, qvel, ctrl)
+        self.sim.clear(mask)  # sim.reset in three parts: the standing state's write compiles with it
+        self._standing_state(mask, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang)
+        self.sim.forward()
 
     def _rand(self, shape, gen: torch.Generator) -> torch.Tensor:
         return torch.rand(shape, device=self.device, generator=gen)
@@ -239,9 +239,10 @@ class Go2:
         self._model_fields = CompiledOrEager(self._model_fields_eager, "task.compile_reset",
                                              "Go2 model fields", mode)
 
-    def _standing_state_eager(self, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang):
-        """``(qpos, qvel)`` of the standing state from the reset's uniform draws in [0, 1) (``u_xy``
-        None: no xy offset), scaled to the ranges of ``init_cfg`` here."""
+    def _standing_state_eager(self, mask, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang):
+        """The standing state (qpos, qvel, ctrl) of the worlds in ``mask`` from the reset's uniform
+        draws in [0, 1) (``u_xy`` None: no xy offset), scaled to the ranges of ``init_cfg`` here,
+        written into the sim (``MjwSim.write_state``)."""
         ic = self.init_cfg
         n = yaw.shape[0]
         qpos = self.sim.init_qpos.expand(n, -1).clone()
@@ -257,15 +258,15 @@ class Go2:
         qvel = torch.zeros(n, self.mjm.nv, device=yaw.device)
         qvel[:, 0:3] = -ic.lin_vel + 2 * ic.lin_vel * u_lin
         qvel[:, 3:6] = -ic.ang_vel + 2 * ic.ang_vel * u_ang
-        return qpos, qvel
+        self.sim.write_state(mask, qpos, qvel, self.default_joint_pos.expand(n, 12))
 
     _standing_state = _standing_state_eager
 
     def _model_fields_eager(self, mask, u):
-        """Per-world ``(friction, solref, mass, ipos)`` from the randomisation's uniform draws
-        ``u`` = (friction, restitution, added mass, COM shift), scaled to the ranges of
-        ``rand_cfg`` here (``None``: the model's defaults); keeps the friction and added mass of
-        the worlds in ``mask``."""
+        """Per-world friction, solref, mass and COM of the worlds in ``mask`` from the
+        randomisation's uniform draws ``u`` = (friction, restitution, added mass, COM shift),
+        scaled to the ranges of ``rand_cfg`` here (``None``: the model's defaults), written into
+        the sim's model fields; keeps the friction and added mass of those worlds."""
         fields = self.sim.default_model_fields
         friction = fields["geom_friction"].clone()
         solref = fields["geom_solref"].clone()
@@ -281,7 +282,7 @@ class Go2:
             solref[:, self.foot_geoms, 1] = restitution_to_damping_ratio(restitution).unsqueeze(-1)
             mass[:, self.base_body] += dm
             ipos[:, self.base_body] += com
-        return friction, solref, mass, ipos
+        self.sim.randomize(mask, geom_friction=friction, geom_solref=solref, body_mass=mass, body_ipos=ipos)
 
     _model_fields = _model_fields_eager
 
@@ -291,9 +292,7 @@ class Go2:
         u = None
         if self.rand_cfg.enabled:
             u = (self._rand((n,), gen), self._rand((n,), gen), self._rand((n,), gen), self._rand((n, 3), gen))
-        friction, solref, mass, ipos = self._model_fields(mask, u)
-        self.sim.randomize(mask, geom_friction=friction, geom_solref=solref, body_mass=mass,
-                           body_ipos=ipos)
+        self._model_fields(mask, u)
 
 
 @dataclass

@@ -252,15 +252,25 @@ class WarpSim:
         Works on device without a host sync: the mask is copied into the sim's own buffer and the
         reset graph clears only the masked worlds.
         """
+        self.clear(mask)
+        self.write_state(mask, qpos, qvel, ctrl)
+        self._run("forward")
+
+    def clear(self, mask: torch.Tensor):
+        """The first part of ``reset``: the worlds in ``mask`` back to the model's defaults (the
+        reset graph); then ``write_state`` and ``forward``."""
         self.reset_mask.copy_(mask)
         self._run("reset")
+
+    def write_state(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor | None = None,
+                    ctrl: torch.Tensor | None = None):
+        """The state of ``reset`` written into the worlds of ``mask`` (torch only: compilable)."""
         m = mask.unsqueeze(-1)
         self.qpos.copy_(torch.where(m, qpos, self.qpos))
         if qvel is not None:
             self.qvel.copy_(torch.where(m, qvel, self.qvel))
         if ctrl is not None:
             self.ctrl.copy_(torch.where(m, ctrl, self.ctrl))
-        self._run("forward")
 
     def forward(self):
         """Recompute derived quantities (kinematics, contacts) for the current qpos / qvel."""
