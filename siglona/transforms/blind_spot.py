@@ -89,9 +89,10 @@ class BlindSpotDrift(PerceptionTransform):
         d_max: elementwise bound of the drift, metres (default 0.10).
         enabled: add the drift (True) or only carry the points (False).
         seed, reset_key: see :class:`SigmaPointTransform`.
-        compile: run the step (:func:`blind_spot_step`) through ``torch.compile``: its ~60 small
-            ops become a few fused kernels. The drift's random draw stays eager (a compiled
-            function cannot take the transform's generator).
+        compile: run the step (:func:`blind_spot_step`) and the partial reset
+            (:func:`blind_spot_reset`) through ``torch.compile``: their small ops become a few
+            fused kernels. The drift's random draw stays eager (a compiled function cannot take
+            the transform's generator).
 
     Examples:
         >>> import torch
