@@ -210,3 +210,19 @@ def test_compiled_equals_eager_with_partial_resets(mode):
     assert counters["stats"]["unique_graphs"] == graphs  # no recompile for another count
     comp.compiled = False
     assert not comp.compiled
+
+
+def test_compiled_step_that_fails_warns_once_and_runs_eagerly():
+    eager, comp = HistoryStack(short_len=2, long_len=2, long_stride=1), HistoryStack(short_len=2, long_len=2,
+                                                                                   long_stride=1, compile=True)
+
+    def broken(*args):
+        raise RuntimeError("no backend")
+
+    comp._step_fn.compiled = broken
+    for h in (eager, comp):
+        h._reset(TensorDict({}, [2]), td([1.0, 2.0]))
+    with pytest.warns(UserWarning, match=r"HistoryStack\(compile=True\), step.*no backend"):
+        got = comp(td([3.0, 4.0]))
+    assert torch.equal(got["sigma_short"], eager(td([3.0, 4.0]))["sigma_short"])
+    assert comp._step_fn.compiled is None  # eager from there on
