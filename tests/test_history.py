@@ -222,7 +222,7 @@ def test_compiled_step_that_fails_warns_once_and_runs_eagerly():
     comp._step_fn.compiled = broken
     for h in (eager, comp):
         h._reset(TensorDict({}, [2]), td([1.0, 2.0]))
-    with pytest.warns(UserWarning, match=r"HistoryStack\(compile=True\), step.*no backend"):
+    with pytest.warns(UserWarning, match=r"HistoryStack\(compile=True\): the compiled step.*no backend"):
         got = comp(td([3.0, 4.0]))
     assert torch.equal(got["sigma_short"], eager(td([3.0, 4.0]))["sigma_short"])
     assert comp._step_fn.compiled is None  # eager from there on

@@ -85,24 +85,22 @@ def test_sync_free_reset_gives_torchrl_rollouts_without_host_reads(mode):
         for key in ref.keys(True, True):
             assert torch.equal(got[key], ref[key]), (on, key)
         if on == "true":
-            td = env.reset()
-            td.set("action", env.action_spec.zero())
-            with HostReads() as reads:
-                for _ in range(6):
-                    _, td = env.step_and_maybe_reset(td)
+            reads = _reads_of_steps(env, 6)
             assert reads.found == [], reads.report()
     # the reads: TorchRL's partial reset reads the device; the sync-free one reads nothing
-    td = free.reset()
-    td.set("action", free.action_spec.zero())
-    with HostReads() as reads:
-        for _ in range(6):
-            _, td = free.step_and_maybe_reset(td)
+    reads = _reads_of_steps(free, 6)
     assert reads.found == [], reads.report()
-    td = plain.reset()
-    td.set("action", plain.action_spec.zero())
+    assert any("torchrl" in r.where for r in _reads_of_steps(plain, 1).found)
+
+
+def _reads_of_steps(env, steps):
+    """The host reads of ``steps`` calls of step_and_maybe_reset after a reset (zero actions)."""
+    td = env.reset()
+    td.set("action", env.action_spec.zero())
     with HostReads() as reads:
-        _, td = plain.step_and_maybe_reset(td)
-    assert any("torchrl" in r.where for r in reads.found)
+        for _ in range(steps):
+            _, td = env.step_and_maybe_reset(td)
+    return reads
 
 
 def test_sync_free_reset_without_a_done_world_changes_nothing():

@@ -9,34 +9,6 @@ from torchrl.envs.transforms import Transform
 from siglona.transforms._geometry import lazy_generator, reset_mask
 
 
-class _CompiledOrEager:
-    """``torch.compile(fn, dynamic=False)``; if its first call fails (an op or backend this
-    machine's compiler cannot handle), one warning naming the transform and the error, then
-    ``fn`` eagerly from there on."""
-
-    def __init__(self, fn, what: str):
-        self.eager, self.what = fn, what
-        self.compiled = torch.compile(fn, dynamic=False)
-        self._ok = False
-
-    def __call__(self, *args):
-        if self.compiled is None:
-            return self.eager(*args)
-        if self._ok:
-            return self.compiled(*args)
-        try:
-            out = self.compiled(*args)
-        except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
-            import warnings
-
-            warnings.warn(f"{self.what}: the compiled function failed on its first call "
-                          f"({type(err).__name__}: {str(err)[:300]}); continuing eagerly")
-            self.compiled = None
-            return self.eager(*args)
-        self._ok = True
-        return out
-
-
 class PerceptionTransform(Transform):
     """Base class: per-env state allocated lazily, a private ``torch.Generator``, reset masks.
 
@@ -73,12 +45,14 @@ class PerceptionTransform(Transform):
 
     @compiled.setter
     def compiled(self, on: bool):
-        name = type(self).__name__
+        from siglona.config import CompiledOrEager  # a failing compiler: one warning, then eager
+
+        flag = f"{type(self).__name__}(compile=True)"
         fn = type(self)._pure_step
-        self._step_fn = _CompiledOrEager(fn, f"{name}(compile=True), step") if on else fn
+        self._step_fn = CompiledOrEager(fn, flag, "step") if on else fn
         reset = type(self)._pure_reset
         if reset is not None:
-            self._reset_fn = _CompiledOrEager(reset, f"{name}(compile=True), reset") if on else reset
+            self._reset_fn = CompiledOrEager(reset, flag, "reset") if on else reset
 
     # ------------------------------------------------------------------ plumbing
     @property
