@@ -242,7 +242,7 @@ class Go2:
     def _standing_state_eager(self, mask, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang):
         """The standing state (qpos, qvel, ctrl) of the worlds in ``mask`` from the reset's uniform
         draws in [0, 1) (``u_xy`` None: no xy offset), scaled to the ranges of ``init_cfg`` here,
-        written into the sim (``MjwSim.write_state``)."""
+        written into the sim (``WarpSim.write_state``)."""
         ic = self.init_cfg
         n = yaw.shape[0]
         qpos = self.sim.init_qpos.expand(n, -1).clone()

@@ -15,13 +15,18 @@ from siglona.transforms._stateful import PerceptionTransform
 __all__ = ["HistoryStack", "history_step", "history_reset"]
 
 
+def _pad(first, pad_first: bool):
+    """What stands in for the frames before the reset: the reset frame or zeros."""
+    return first if pad_first else torch.zeros_like(first)
+
+
 def _window(ring, first, head, off, count, ring_len: int, pad_first: bool):
     """Frames ``off`` steps ago (offsets oldest first) from ``ring`` [R, *B, F] -> ``[*B, len, F]``,
     padded where the offset precedes the reset (``count`` [*B] steps since it)."""
     idx = torch.remainder(head - off, ring_len)
     win = ring.index_select(0, idx).movedim(0, -2)  # [*B, len, F]
     ok = off <= count.unsqueeze(-1)  # [*B, len]
-    pad = (first if pad_first else torch.zeros_like(first)).unsqueeze(-2)
+    pad = _pad(first, pad_first).unsqueeze(-2)
     return torch.where(ok.unsqueeze(-1), win, pad)
 
 
@@ -43,10 +48,11 @@ def history_step(rings, firsts, longs, count, head, frames, short_off, long_off,
     head = torch.remainder(head + 1, ring_len)
     count = count + 1
     new_longs = []
+    if strided:  # the long window moves on at the step after each multiple of the stride
+        shift = (torch.remainder(count, long_stride) == (1 % long_stride))[..., None, None]
     for i, (ring, f) in enumerate(zip(rings, frames)):
         ring.index_copy_(0, head.view(1), f.unsqueeze(0))
         if strided:
-            shift = (torch.remainder(count, long_stride) == (1 % long_stride))[..., None, None]
             long, cur = longs[i], f.unsqueeze(-2)
             new_longs.append(torch.where(shift, torch.cat([long[..., 1:, :], cur], -2),
                                          torch.cat([long[..., :-1, :], cur], -2)))
@@ -68,7 +74,7 @@ def history_reset(rings, firsts, longs, count, head, frames, mask, short_off, lo
         new_firsts.append(torch.where(m, f, first))
         if strided:
             long = longs[i]
-            fresh = (f if pad_first else torch.zeros_like(f)).unsqueeze(-2).expand(long.shape).clone()
+            fresh = _pad(f, pad_first).unsqueeze(-2).expand(long.shape).clone()
             fresh[..., -1, :] = f
             new_longs.append(torch.where(m.unsqueeze(-1), fresh, long))
     return _outputs(rings, new_firsts, new_longs, head, count, short_off, long_off, ring_len, strided, pad_first), \
@@ -184,13 +190,10 @@ class HistoryStack(PerceptionTransform):
             self._ring[key] = ring
             self._first[key] = f.clone()
             if self.long_mode == "strided":
-                long = self._pad_value(f).unsqueeze(-2).expand(*f.shape[:-1], self.long_len, f.shape[-1]).clone()
+                long = _pad(f, self.pad == "first").unsqueeze(-2).expand(*f.shape[:-1], self.long_len, f.shape[-1]).clone()
                 long[..., -1, :] = f
                 self._long[key] = long
         self._mark_state(batch, device)
-
-    def _pad_value(self, first):
-        return first if self.pad == "first" else torch.zeros_like(first)
 
     def _state(self):
         keys = self.in_keys
