@@ -65,6 +65,10 @@ class PPOConfig:
     # captured as a CUDA graph (Collector(cudagraph_policy=), tensordict's CudaGraphModule)
     compile_policy: bool = False
     cudagraph_policy: bool = False
+    # the whole batch (steps_per_env x [policy, env step, partial reset], physics included) captured
+    # once as one CUDA graph and replayed (siglona.graphed.GraphedCollector); needs CUDA and
+    # env.sync_free_reset=true; the first two batches run eagerly
+    cudagraph_rollout: bool = False
     # mixed precision of the update: None (float32; TF32 products per matmul_precision) or "bf16"
     # (the loss's forward under torch.autocast(bfloat16); parameters, Adam, GAE and collection stay
     # float32, and the policy's outputs are cast back to float32). Not for recurrent policies.
@@ -179,6 +183,14 @@ class PPO:
         if cfg.amp is not None and self.recurrent:
             raise ValueError("algo.amp does not support recurrent (gru) policies")
         self._amp = cfg.amp == "bf16"
+        if cfg.cudagraph_rollout:
+            if cfg.cudagraph_policy:
+                raise ValueError("algo.cudagraph_rollout captures the policy with the rollout: leave "
+                                 "algo.cudagraph_policy false")
+            if self.recurrent:
+                raise ValueError("algo.cudagraph_rollout does not support recurrent (gru) policies yet")
+            if torch.device(self.device).type != "cuda":
+                raise ValueError(f"algo.cudagraph_rollout needs a CUDA device, the env is on {self.device}")
         if cfg.cudagraph_policy and torch.device(self.device).type != "cuda":
             raise ValueError(f"algo.cudagraph_policy needs a CUDA device, the env is on {self.device}")
         self._compiled_ok = False  # set once the first compiled minibatch ran
@@ -354,10 +366,18 @@ class PPO:
         logs["value_target_mean"] = batch["value_target"].mean()
         return logs
 
-    def make_collector(self) -> Collector:
+    def make_collector(self):
         """The torchrl ``Collector`` of :meth:`train`: one batch of ``steps_per_env`` steps of every
-        env per iteration, actions sampled, the policy compiled / CUDA-graphed as configured."""
+        env per iteration, actions sampled, the policy compiled / CUDA-graphed as configured; with
+        ``algo.cudagraph_rollout`` a :class:`siglona.graphed.GraphedCollector` instead."""
         cfg = self.cfg
+        if cfg.cudagraph_rollout:
+            from .graphed import GraphedCollector
+
+            policy = self.rollout_policy
+            if cfg.compile_policy:
+                policy = torch.compile(policy)
+            return GraphedCollector(self.env, policy, cfg.steps_per_env, ExplorationType.RANDOM)
         return Collector(
             self.env, self.rollout_policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
             device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
@@ -391,6 +411,8 @@ class PPO:
         logs: dict = {}
         try:
             for batch in collector:
+                if cfg.cudagraph_rollout:  # a replay returns at once: time the GPU's work
+                    torch.cuda.synchronize(self.device)
                 t_collect = time.perf_counter()
                 train_logs = self._update(batch)
                 if self.world_size > 1 and hasattr(getattr(self.env, "base_env", self.env), "sync_distributed"):

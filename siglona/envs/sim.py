@@ -9,6 +9,7 @@ after a step needs no synchronisation. The same code runs on Warp's CPU device f
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -112,6 +113,7 @@ class WarpSim:
         self.init_ctrl = torch.as_tensor(mjd.ctrl, dtype=torch.float32, device=self.device)
 
         self._torch_stream = self._wp_stream = None
+        self._external = False  # True while torch captures the sim's work (external_capture)
         self._graphs: dict[str, object] = {}
         self._use_graph = bool(cfg.graph) and self.wp_device.is_cuda
         self._warm_up()
@@ -229,10 +231,34 @@ class WarpSim:
     def _run(self, name: str):
         with self._stream():
             graph = self._graphs.get(name)
-            if graph is not None:
+            # inside a capture of torch's (``siglona.graphed``) the kernels themselves are
+            # recorded: a graph cannot be launched into a capturing stream
+            if graph is not None and not self._external:
                 wp.capture_launch(graph)
             else:
                 self._fns[name]()
+
+    @staticmethod
+    @contextlib.contextmanager
+    def external_capture(sims):
+        """While torch captures a CUDA graph on its current stream: every sim of ``sims`` runs its
+        kernels (not its own graphs) into that stream, and Warp knows of the capture
+        (``wp.capture_begin(external=True)``), once per device."""
+        begun = []
+        try:
+            for sim in sims:
+                sim._external = True
+                ts = torch.cuda.current_stream(sim.device)
+                sim._torch_stream, sim._wp_stream = ts, wp.stream_from_torch(ts)
+                if all(other.wp_device != sim.wp_device for other in begun):
+                    wp.capture_begin(stream=sim._wp_stream, external=True)
+                    begun.append(sim)
+            yield
+        finally:
+            for sim in begun:
+                wp.capture_end(stream=sim._wp_stream)
+            for sim in sims:
+                sim._external = False
 
     # -- public API --------------------------------------------------------------------------
     @property

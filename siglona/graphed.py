@@ -1,0 +1,321 @@
+"""Collection replayed as one CUDA graph: ``GraphedCollector``.
+
+A SigLoMa collector step is launch-bound on a GPU: with the CUDA defaults the GPU idled 65 % of
+an env step (seventh-session profile) while the host dispatched a few hundred small kernels per
+step. ``GraphedCollector`` records one whole batch (``steps`` x [policy, ``step_and_maybe_reset``]
+of a batched env, MuJoCo Warp physics included) as one CUDA graph once, and from then on each
+batch is one graph replay: the host issues one launch per batch instead of thousands.
+
+What a graph needs from the env, and how this module gets or checks it:
+
+* **No host reads in the step path.** The env's partial resets must be the sync-free ones
+  (``env.sync_free_reset=true``, see :class:`siglona.envs.batched.SyncFreeReset`); a read that is
+  left raises at capture, and the collector then runs eagerly after one warning.
+* **Physics inside the capture.** :class:`siglona.envs.sim.WarpSim` launches its kernels, not its
+  own Warp graphs, while torch captures (a graph cannot be launched into a capturing stream), and
+  Warp is told of the capture (``wp.capture_begin(external=True)``).
+* **Random draws.** Every CUDA ``torch.Generator`` reachable from the env and the policy is
+  registered with the graph (``CUDAGraph.register_generator_state``), so each replay draws new
+  numbers; the policy's sampling uses the default generator, which torch registers itself.
+* **State across batches.** siglona's transforms keep their state functionally (``self.x =
+  f(self.x)``): a new tensor each step. A graph replays the addresses of its capture, so the
+  state it ends a batch with must be where the next replay starts reading. At capture,
+  :func:`tensor_state` lists every tensor attribute reachable from the env and the policy; after
+  the last step every attribute that the rollout rebound is copied back into the tensor it held
+  before (captured too) and the attribute is set back to it.
+* **Python state.** A Python number that the step changes (a ring index kept as an ``int``) would
+  be frozen at its capture value. The eager warm-up batch compares every number attribute before
+  and after, and the collector refuses the capture, naming the attribute, if one changed.
+
+:meth:`GraphedCollector.rollout_eager` runs the same rollout (and the same state hand-over)
+without a graph: on the CPU it stands in for the replay in tests, and it is what the collector
+falls back to. A batch is a ``TensorDict`` ``[num_envs, steps]`` in the graph's own memory: the
+next batch overwrites it, so clone what must outlive one iteration.
+"""
+
+from __future__ import annotations
+
+import numbers
+import warnings
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+__all__ = ["GraphedCollector", "tensor_state", "number_state", "generators"]
+
+# objects of these packages are walked into for state (the env, its transforms and the policy)
+_WALK_PACKAGES = ("siglona", "torchrl", "tensordict.nn")
+
+
+def _walkable(obj) -> bool:
+    mod = type(obj).__module__ or ""
+    return isinstance(obj, nn.Module) or any(mod == p or mod.startswith(p + ".") for p in _WALK_PACKAGES)
+
+
+def _children(obj):
+    """(key, value) pairs of the containers and objects that hold state."""
+    if isinstance(obj, dict):
+        return list(obj.items())
+    if isinstance(obj, (list, tuple)):
+        return list(enumerate(obj))
+    d = getattr(obj, "__dict__", None)
+    return list(d.items()) if isinstance(d, dict) else []
+
+
+def _walk(roots, visit):
+    """Depth-first over the objects reachable from ``roots``: ``visit(owner, key, value, path)``
+    for every attribute, dict entry or list item; walks into dicts, lists, tuples and the objects
+    of siglona, TorchRL and tensordict.nn (modules included). TensorDicts are data, not state,
+    and are not walked into."""
+    seen: set[int] = set()
+    stack = [(r, name) for name, r in roots]
+    while stack:
+        obj, path = stack.pop()
+        if id(obj) in seen:
+            continue
+        seen.add(id(obj))
+        for key, value in _children(obj):
+            sub = f"{path}.{key}" if not isinstance(obj, (dict, list, tuple)) else f"{path}[{key!r}]"
+            visit(obj, key, value, sub)
+            if isinstance(value, (torch.Tensor, TensorDictBase, torch.Generator)):
+                continue
+            if isinstance(value, (dict, list, tuple)) or _walkable(value):
+                stack.append((value, sub))
+
+
+def tensor_state(roots) -> list[tuple[object, object, torch.Tensor, str]]:
+    """Every tensor held by an attribute, dict entry or list item reachable from ``roots``
+    (``[(name, object), ...]``): ``(owner, key, tensor, path)``."""
+    found = []
+
+    def visit(owner, key, value, path):
+        if isinstance(value, torch.Tensor) and not isinstance(owner, tuple):
+            found.append((owner, key, value, path))
+
+    _walk(roots, visit)
+    return found
+
+
+def number_state(roots) -> dict[str, object]:
+    """Every Python number (bool, int, float) reachable from ``roots``, by path."""
+    found = {}
+
+    def visit(owner, key, value, path):
+        if isinstance(value, numbers.Number) and not isinstance(value, torch.Tensor):
+            found[path] = value
+
+    _walk(roots, visit)
+    return found
+
+
+def generators(roots, device_type: str = "cuda") -> list[torch.Generator]:
+    """The distinct ``torch.Generator`` objects of ``device_type`` reachable from ``roots``."""
+    found: dict[int, torch.Generator] = {}
+
+    def visit(owner, key, value, path):
+        if isinstance(value, torch.Generator) and value.device.type == device_type:
+            found[id(value)] = value
+
+    _walk(roots, visit)
+    return list(found.values())
+
+
+def _objects(roots, cls):
+    """``(owner, key, obj, path)`` for every instance of ``cls`` reachable from ``roots``."""
+    found = []
+
+    def visit(owner, key, value, path):
+        if isinstance(value, cls):
+            found.append((owner, key, value, path))
+
+    _walk(roots, visit)
+    return found
+
+
+def _get(owner, key):
+    return owner[key] if isinstance(owner, (dict, list)) else getattr(owner, key)
+
+
+def _set(owner, key, value):
+    if isinstance(owner, (dict, list)):
+        owner[key] = value
+    else:
+        setattr(owner, key, value)
+
+
+class _StateHandOver:
+    """The tensors that the roots hold now; after a rollout, :meth:`restore` copies every tensor
+    that a rollout put in their place into the one held before and puts that one back."""
+
+    def __init__(self, roots):
+        self.entries = [(o, k, t, p) for o, k, t, p in tensor_state(roots) if not isinstance(t, nn.Parameter)]
+
+    def restore(self):
+        for owner, key, before, path in self.entries:
+            now = _get(owner, key)
+            if now is before:
+                continue
+            if not isinstance(now, torch.Tensor) or now.shape != before.shape or now.dtype != before.dtype:
+                got = f"{tuple(now.shape)} {now.dtype}" if isinstance(now, torch.Tensor) else type(now).__name__
+                raise RuntimeError(f"graphed collection: the state {path} changed from {tuple(before.shape)} "
+                                   f"{before.dtype} to {got} in a rollout; a graph cannot carry it")
+            before.copy_(now)
+            _set(owner, key, before)
+
+
+class GraphedCollector:
+    """Batches of ``steps`` steps of every world of ``env`` under ``policy``, replayed as one CUDA
+    graph (module docstring).
+
+    Args:
+        env: a batched TorchRL env (batch size ``[num_envs]``) on a CUDA device whose partial
+            resets read nothing on the host (``env.sync_free_reset = True``).
+        policy: a TensorDictModule-like callable that writes the action into the tensordict.
+        steps: steps per world and batch (``algo.steps_per_env``).
+        exploration_type: the exploration type of collection (sampled actions by default).
+        graph: False runs every batch eagerly (same rollout, same state hand-over): what the CPU
+            runs, and what the collector falls back to if capture fails.
+        warmup: eager batches before the capture (lazy allocations and torch.compile happen in the
+            first; the later ones check that a rollout changes no Python number).
+
+    Iterating yields the batches (``TensorDict [num_envs, steps]``) without end; each replaces the
+    previous one in place when graphed.
+    """
+
+    def __init__(self, env, policy, steps: int, exploration_type=None, graph: bool = True, warmup: int = 2):
+        from torchrl.envs.utils import ExplorationType
+
+        self.env, self.policy, self.steps = env, policy, int(steps)
+        if self.steps <= 0:
+            raise ValueError(f"steps must be a positive integer, got {steps}")
+        if int(warmup) < 2:
+            raise ValueError(f"warmup must be >= 2 (the first eager batch allocates the state, the second "
+                             f"checks that no Python number changes), got {warmup}")
+        self.device = torch.device(env.device)
+        if graph and self.device.type != "cuda":
+            raise ValueError(f"algo.cudagraph_rollout needs a CUDA device, the env is on {self.device}")
+        sync_free = getattr(env, "_sync_free", None)
+        if not (callable(sync_free) and sync_free()):
+            raise ValueError("algo.cudagraph_rollout needs partial resets without host reads: set "
+                             "env.sync_free_reset=true (a flat done group of a siglona env)")
+        self.exploration_type = ExplorationType.RANDOM if exploration_type is None else exploration_type
+        self.graph_enabled, self.warmup = bool(graph), int(warmup)
+        self._roots = [("env", env), ("policy", policy)]
+        self._carrier: TensorDictBase | None = None
+        self._graph = None
+        self._batch: TensorDictBase | None = None
+        self.batches = 0
+
+    # -- the rollout ------------------------------------------------------------------------------
+    def _contexts(self):
+        import contextlib
+
+        from torchrl.envs.utils import set_exploration_type
+
+        stack = contextlib.ExitStack()
+        stack.enter_context(torch.no_grad())
+        stack.enter_context(set_exploration_type(self.exploration_type))
+        return stack
+
+    def _rollout(self, carrier: TensorDictBase):
+        """``steps`` x (policy, ``step_and_maybe_reset``), as TorchRL's Collector does; returns the
+        stacked batch and the carrier of the next batch."""
+        outs = []
+        td = carrier.copy()  # the policy and the step add keys to their input: not to the carrier
+        for _ in range(self.steps):
+            td = self.policy(td)
+            out, td = self.env.step_and_maybe_reset(td)
+            outs.append(out)
+        return torch.stack(outs, dim=-1), td
+
+    def _hand_over(self, nxt: TensorDictBase):
+        """The next batch's carrier into the static carrier (its keys must not change)."""
+        if set(nxt.keys(True, True)) != set(self._carrier.keys(True, True)):
+            a, b = set(nxt.keys(True, True)), set(self._carrier.keys(True, True))
+            raise RuntimeError(f"graphed collection: the carrier's keys changed over a batch "
+                               f"(new {sorted(map(str, a - b))}, gone {sorted(map(str, b - a))})")
+        self._carrier.update_(nxt)
+
+    def rollout_eager(self) -> TensorDictBase:
+        """One batch without a graph, with the same hand-over of the state and the carrier."""
+        if self._carrier is None:
+            self._carrier = self.env.reset()
+        with self._contexts():
+            hand = _StateHandOver(self._roots)
+            batch, nxt = self._rollout(self._carrier)
+            if self.batches == 0:
+                # the first batch: the policy's outputs join the carrier (its keys from here on)
+                self._carrier = nxt.clone()
+            else:
+                self._hand_over(nxt)
+            hand.restore()
+        self.batches += 1
+        return batch
+
+    # -- the graph --------------------------------------------------------------------------------
+    def _check_numbers(self, before: dict):
+        after = number_state(self._roots)
+        changed = sorted(p for p, v in after.items() if p in before and before[p] != v)
+        if changed:
+            raise RuntimeError("graphed collection: a rollout changed the Python numbers "
+                               f"{', '.join(changed[:6])}; a graph would freeze them (keep them as tensors)")
+
+    def _capture(self):
+        from .envs.sim import WarpSim
+
+        sims = {id(o): o for _, _, o, _ in _objects(self._roots, WarpSim)}
+        gens = generators(self._roots, "cuda")
+        g = torch.cuda.CUDAGraph()
+        if gens:
+            register = getattr(g, "register_generator_state", None)
+            if register is None:
+                raise RuntimeError(f"this torch ({torch.__version__}) cannot register the env's own "
+                                   "generators with a CUDA graph")
+            for gen in gens:
+                register(gen)
+        hand = _StateHandOver(self._roots)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(torch.cuda.current_stream(self.device))
+        try:
+            with self._contexts(), torch.cuda.graph(g, stream=side, capture_error_mode="thread_local"):
+                with WarpSim.external_capture(list(sims.values())):
+                    batch, nxt = self._rollout(self._carrier)
+                    self._hand_over(nxt)
+                    hand.restore()
+        except BaseException:
+            try:
+                hand.restore()  # the eager tensors back, whatever the capture left
+            except RuntimeError:
+                pass
+            raise
+        torch.cuda.current_stream(self.device).wait_stream(side)
+        self._graph, self._batch = g, batch
+
+    def next_batch(self) -> TensorDictBase:
+        """The next batch: eager for the warm-up, then captured once and replayed."""
+        if self._graph is not None:
+            self._graph.replay()
+            self.batches += 1
+            return self._batch
+        if not self.graph_enabled or self.batches < self.warmup:
+            before = number_state(self._roots) if self.graph_enabled else None
+            batch = self.rollout_eager()
+            if before is not None and self.batches > 1:
+                self._check_numbers(before)
+            return batch
+        try:
+            self._capture()
+        except Exception as err:  # noqa: BLE001 - any capture failure: say it, then run eagerly
+            warnings.warn(f"algo.cudagraph_rollout: capturing the rollout as a CUDA graph failed "
+                          f"({type(err).__name__}: {str(err)[:400]}); collecting eagerly")
+            self.graph_enabled = False
+            return self.rollout_eager()
+        return self.next_batch()
+
+    def __iter__(self):
+        while True:
+            yield self.next_batch()
+
+    def shutdown(self):
+        self._graph = self._batch = None

@@ -1,0 +1,203 @@
+"""GraphedCollector (siglona.graphed): the rollout, the hand-over of state between batches, and
+the checks that make a CUDA graph of it safe. On the CPU the hand-over runs without a graph and
+must give a plain loop's rollouts bitwise; the replay itself is checked on CUDA."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+from torch import nn
+
+from siglona.graphed import GraphedCollector, _StateHandOver, generators, number_state, tensor_state
+
+from _dummy_env import requires_cuda
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+class _Holder:  # what the walker walks into: objects of siglona's own modules
+    __module__ = "siglona.testing"
+
+
+def test_walker_finds_tensors_numbers_and_generators_in_nested_state():
+    inner = _Holder()
+    inner.x = torch.zeros(3)
+    inner.n = 4
+    inner.gen = torch.Generator()
+    outer = _Holder()
+    outer.parts = [inner, {"y": torch.ones(2)}]
+    outer.mod = nn.Linear(2, 2)
+    outer.data = TensorDict({"z": torch.zeros(1)}, [])  # data, not state: not walked into
+    outer.loop = outer
+    roots = [("env", outer)]
+    paths = {p for _, _, _, p in tensor_state(roots)}
+    assert "env.parts[0].x" in paths and "env.parts[1]['y']" in paths
+    assert any(p.startswith("env.mod") and p.endswith("['weight']") for p in paths)
+    assert not any("z" in p for p in paths)
+    assert number_state(roots)["env.parts[0].n"] == 4
+    assert generators(roots, "cpu") == [inner.gen]
+
+
+def test_hand_over_puts_a_rebound_state_back_into_its_tensor():
+    obj = _Holder()
+    obj.state = torch.zeros(2)
+    obj.fixed = torch.ones(2)
+    first = obj.state
+    hand = _StateHandOver([("env", obj)])
+    obj.state = obj.state + 3  # functional update, as siglona's transforms do
+    obj.fixed.add_(1)  # in place: nothing to hand over
+    hand.restore()
+    assert obj.state is first and torch.equal(first, torch.full((2,), 3.0))
+    assert torch.equal(obj.fixed, torch.full((2,), 2.0))
+    obj.state = torch.zeros(3)
+    with pytest.raises(RuntimeError, match=r"env\.state changed from \(2,\)"):
+        hand.restore()
+
+
+def _build(extra=()):
+    from siglona.config import to_container
+    from siglona.modules import build_policy
+    from siglona.pipeline import make_siglona_env
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=[
+            "device=cpu", "env.num_envs=16", "logger.backends=[csv]", "task.objects.variants=1", "+experiment=siglona",
+            # 0.1 s episodes with staggered starts: worlds finish (and reset) at every step
+            "task.base=ideal", "task.episode_s=0.1", "task.stagger_start=true", "env.sync_free_reset=true", *extra])
+    env = make_siglona_env(cfg, "cpu")
+    torch.manual_seed(0)
+    parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+    for t in parts.primers:
+        env.append_transform(t)
+    env.set_seed(5)
+    return env, parts.actor
+
+
+@pytest.mark.parametrize("history_compile", ["false", "true"])
+def test_rollouts_with_the_hand_over_equal_a_plain_loop(history_compile):
+    """Three batches of the collector's eager rollout (the state handed back into the tensors of
+    the batch before, as a replay needs) against 24 steps of a plain loop, bitwise; and the
+    batch has the keys of TorchRL's Collector."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    extra = [f"perception.history.compile={history_compile}"]
+    env, actor = _build(extra)
+    torch.manual_seed(1)
+    col = GraphedCollector(env, actor, 8, graph=False)
+    got = [col.next_batch().clone() for _ in range(3)]
+    assert got[0].shape == (16, 8)
+
+    env2, actor2 = _build(extra)
+    torch.manual_seed(1)
+    td, outs = env2.reset(), []
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        for _ in range(24):
+            td = actor2(td)
+            out, td = env2.step_and_maybe_reset(td)
+            outs.append(out.clone())
+    ref = torch.stack(outs, -1)
+    assert ref["next", "done"].any(0).all(), "precondition: worlds reset at every step"
+    for i, batch in enumerate(got):
+        part = ref[:, 8 * i:8 * i + 8]
+        assert set(batch.keys(True, True)) == set(part.keys(True, True))
+        for key in part.keys(True, True):
+            assert torch.equal(batch[key], part[key]), (i, key)
+
+    env3, actor3 = _build(extra)
+    torchrl_batch = next(iter(Collector(env3, actor3, frames_per_batch=16 * 8, total_frames=-1, device="cpu",
+                                        trust_policy=True, auto_register_policy_transforms=False,
+                                        track_traj_ids=False)))
+    assert set(torchrl_batch.keys(True, True)) == set(got[0].keys(True, True))
+
+
+def test_a_python_number_changed_by_the_rollout_refuses_the_capture():
+    env, actor = _build()
+    col = GraphedCollector(env, actor, 4, graph=False)
+    col.graph_enabled = True  # the warm-up's checks, without a GPU
+    col.next_batch()
+    col.next_batch()  # the sim50 pipeline keeps its state in tensors: nothing changes
+    holder = _Holder()
+    holder.head = 0
+    env.base_env._probe = holder
+
+    def bump(td, _step=env.base_env._step):
+        holder.head += 1
+        return _step(td)
+
+    env.base_env._step = bump
+    col.batches = 1
+    with pytest.raises(RuntimeError, match=r"_probe\.head"):
+        col.next_batch()
+
+
+def test_graphed_collection_refuses_what_a_graph_cannot_run():
+    env, actor = _build(["env.sync_free_reset=false"])
+    with pytest.raises(ValueError, match="env.sync_free_reset=true"):
+        GraphedCollector(env, actor, 4, graph=False)
+    env.sync_free_reset = True
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        GraphedCollector(env, actor, 4, graph=True)
+    with pytest.raises(ValueError, match="warmup must be >= 2"):
+        GraphedCollector(env, actor, 4, graph=False, warmup=1)
+
+
+def test_ppo_checks_the_graphed_rollout_options():
+    from siglona.modules import build_policy  # noqa: F401 - the env's policy parts come from _build
+    from siglona.ppo import PPO, PPOConfig
+
+    env, actor = _build()
+
+    class Parts:
+        pass
+
+    parts = Parts()
+    parts.actor, parts.critic, parts.normalizer, parts.recurrent = actor, actor, None, False
+    with pytest.raises(ValueError, match="leave algo.cudagraph_policy false"):
+        PPO(env, parts, PPOConfig(cudagraph_rollout=True, cudagraph_policy=True), progress=False)
+    with pytest.raises(ValueError, match="cudagraph_rollout needs a CUDA device"):
+        PPO(env, parts, PPOConfig(cudagraph_rollout=True), progress=False)
+
+
+@requires_cuda
+def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA only
+    """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
+    1-2 are the warm-up), every key to float32 round-off, with resets at every step."""
+    from siglona.config import to_container
+    from siglona.modules import build_policy
+    from siglona.pipeline import make_siglona_env
+
+    def build():
+        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+            cfg = compose("config", overrides=[
+                "device=cuda", "env.num_envs=64", "logger.backends=[csv]", "+experiment=siglona",
+                "task.episode_s=0.3", "task.stagger_start=true", "env.sync_free_reset=true",
+                "task.compile=false", "perception.sigma.compile=false"])  # eager ops: no minutes of compiling
+        env = make_siglona_env(cfg, "cuda")
+        torch.manual_seed(0)
+        parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+        for t in parts.primers:
+            env.append_transform(t)
+        parts.actor.to("cuda")
+        env.set_seed(5)
+        return env, parts.actor
+
+    batches = {}
+    for graph in (False, True):
+        env, actor = build()
+        torch.manual_seed(1)
+        col = GraphedCollector(env, actor, 8, graph=graph)
+        batches[graph] = [col.next_batch().clone() for _ in range(5)]
+        if graph:
+            assert col._graph is not None, "the capture fell back to eager"
+    for i, (a, b) in enumerate(zip(batches[False], batches[True])):
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            x, y = a[key], b[key]
+            if x.dtype.is_floating_point:
+                torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4, msg=f"batch {i} {key}")
+            else:
+                assert torch.equal(x, y), (i, key)
+    assert batches[True][4]["next", "done"].any()
