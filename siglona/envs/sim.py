@@ -256,7 +256,8 @@ class WarpSim:
             yield
         finally:
             for sim in begun:
-                wp.capture_end(stream=sim._wp_stream)
+                # kept: Warp's record of the capture holds the modules the graph launches
+                sim._external_capture = wp.capture_end(stream=sim._wp_stream)
             for sim in sims:
                 sim._external = False
 
