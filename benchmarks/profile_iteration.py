@@ -111,11 +111,24 @@ def main(argv=None):
     def update():
         ppo._update(rollout["batch"].clone())
 
+    graphed = {}
+
+    def collect_graphed():  # algo.cudagraph_rollout: one replay of the captured batch
+        graphed["col"].next_batch()
+
     for _ in range(5):  # first episodes end staggered: from here on worlds reset every step
         collector_step()
     regions = [("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
                ("collector step, resets", collector_step, 10),
                (f"rollout of {algo.steps_per_env} steps", collect, 2), ("PPO update (one batch)", update, 2)]
+    if algo.cudagraph_rollout:
+        from siglona.graphed import GraphedCollector
+
+        col = graphed["col"] = GraphedCollector(env, actor, algo.steps_per_env)
+        for _ in range(col.warmup + 1):  # the eager warm-up, then the capture and its first replay
+            col.next_batch()
+        state_graph = "captured" if col._graph is not None else "capture failed: eager"
+        regions.append((f"graphed rollout ({state_graph})", collect_graphed, 5))
     name = torch.cuda.get_device_name(dev) if torch.device(dev).type == "cuda" else "cpu"
     out = {"device": name, "num_envs": n, "compile": args.compile, "overrides": args.set, "regions": {}}
     extra = f", {' '.join(args.set)}" if args.set else ""
