@@ -24,8 +24,8 @@ What a graph needs from the env, and how this module gets or checks it:
   the last step every attribute that the rollout rebound is copied back into the tensor it held
   before (captured too) and the attribute is set back to it.
 * **Python state.** A Python number that the step changes (a ring index kept as an ``int``) would
-  be frozen at its capture value. The eager warm-up batch compares every number attribute before
-  and after, and the collector refuses the capture, naming the attribute, if one changed.
+  be frozen at its capture value. The eager warm-up batches compare every number attribute before
+  and after; if one changed, the collector says so (naming it) and collects eagerly.
 
 :meth:`GraphedCollector.rollout_eager` runs the same rollout (and the same state hand-over)
 without a graph: on the CPU it stands in for the replay in tests, and it is what the collector
@@ -302,16 +302,22 @@ class GraphedCollector:
             before = number_state(self._roots) if self.graph_enabled else None
             batch = self.rollout_eager()
             if before is not None and self.batches > 1:
-                self._check_numbers(before)
+                try:
+                    self._check_numbers(before)
+                except RuntimeError as err:
+                    self._give_up(err)
             return batch
         try:
             self._capture()
         except Exception as err:  # noqa: BLE001 - any capture failure: say it, then run eagerly
-            warnings.warn(f"algo.cudagraph_rollout: capturing the rollout as a CUDA graph failed "
-                          f"({type(err).__name__}: {str(err)[:400]}); collecting eagerly")
-            self.graph_enabled = False
+            self._give_up(err)
             return self.rollout_eager()
         return self.next_batch()
+
+    def _give_up(self, err: Exception):
+        warnings.warn(f"algo.cudagraph_rollout: the rollout cannot be replayed as a CUDA graph "
+                      f"({type(err).__name__}: {str(err)[:400]}); collecting eagerly")
+        self.graph_enabled = False
 
     def __iter__(self):
         while True:

@@ -113,7 +113,7 @@ def test_rollouts_with_the_hand_over_equal_a_plain_loop(history_compile):
     assert set(torchrl_batch.keys(True, True)) == set(got[0].keys(True, True))
 
 
-def test_a_python_number_changed_by_the_rollout_refuses_the_capture():
+def test_a_python_number_changed_by_the_rollout_turns_the_graph_off():
     env, actor = _build()
     col = GraphedCollector(env, actor, 4, graph=False)
     col.graph_enabled = True  # the warm-up's checks, without a GPU
@@ -129,8 +129,9 @@ def test_a_python_number_changed_by_the_rollout_refuses_the_capture():
 
     env.base_env._step = bump
     col.batches = 1
-    with pytest.raises(RuntimeError, match=r"_probe\.head"):
-        col.next_batch()
+    with pytest.warns(UserWarning, match=r"_probe\.head.*collecting eagerly"):
+        batch = col.next_batch()
+    assert not col.graph_enabled and batch.shape == (16, 4)
 
 
 def test_graphed_collection_refuses_what_a_graph_cannot_run():
