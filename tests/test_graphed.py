@@ -75,15 +75,15 @@ def _build(extra=()):
     return env, parts.actor
 
 
-@pytest.mark.parametrize("history_compile", ["false", "true"])
-def test_rollouts_with_the_hand_over_equal_a_plain_loop(history_compile):
+@pytest.mark.parametrize("extra", [["perception.history.compile=false"], ["perception.history.compile=true"],
+                                   ["perception=kf5hz"]], ids=["sim50", "sim50-history-compiled", "kf5hz"])
+def test_rollouts_with_the_hand_over_equal_a_plain_loop(extra):
     """Three batches of the collector's eager rollout (the state handed back into the tensors of
     the batch before, as a replay needs) against 24 steps of a plain loop, bitwise; and the
     batch has the keys of TorchRL's Collector."""
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    extra = [f"perception.history.compile={history_compile}"]
     env, actor = _build(extra)
     torch.manual_seed(1)
     col = GraphedCollector(env, actor, 8, graph=False)
@@ -113,12 +113,25 @@ def test_rollouts_with_the_hand_over_equal_a_plain_loop(history_compile):
     assert set(torchrl_batch.keys(True, True)) == set(got[0].keys(True, True))
 
 
+@pytest.mark.parametrize("mode", ["sim50", "kf5hz", "raw5hz"])
+def test_no_perception_mode_keeps_state_in_python_numbers(mode):
+    """The warm-up's check on every perception mode: a rollout changes no Python number (the
+    ring indices of the 5 Hz modes are device tensors), so the graph stays on."""
+    env, actor = _build([f"perception={mode}"])
+    col = GraphedCollector(env, actor, 4, graph=False)
+    col.graph_enabled = True  # the warm-up's checks, without a GPU
+    col.next_batch()
+    col.next_batch()
+    assert col.graph_enabled
+
+
 def test_a_python_number_changed_by_the_rollout_turns_the_graph_off():
     env, actor = _build()
     col = GraphedCollector(env, actor, 4, graph=False)
     col.graph_enabled = True  # the warm-up's checks, without a GPU
     col.next_batch()
     col.next_batch()  # the sim50 pipeline keeps its state in tensors: nothing changes
+    assert col.graph_enabled
     holder = _Holder()
     holder.head = 0
     env.base_env._probe = holder

@@ -9,6 +9,16 @@ from torchrl.envs.transforms import Transform
 from siglona.transforms._geometry import lazy_generator, reset_mask
 
 
+def ring_get(buf: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+    """``buf[slot]`` for a 0-d long ``slot`` on ``buf``'s device, without reading it on the host."""
+    return buf.index_select(0, slot.reshape(1)).squeeze(0)
+
+
+def ring_put(buf: torch.Tensor, slot: torch.Tensor, value: torch.Tensor) -> None:
+    """``buf[slot] = value`` for a 0-d long ``slot``, in place, without a host read."""
+    buf.index_copy_(0, slot.reshape(1), value.unsqueeze(0).to(buf.dtype))
+
+
 class PerceptionTransform(Transform):
     """Base class: per-env state allocated lazily, a private ``torch.Generator``, reset masks.
 

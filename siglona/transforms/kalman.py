@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 
 from siglona.transforms._geometry import as_intrinsics, relative_pose
-from siglona.transforms._stateful import PerceptionTransform
+from siglona.transforms._stateful import PerceptionTransform, ring_get, ring_put
 
 __all__ = ["KFUpsample", "kf_transition", "kf_predict", "kf_update", "inverse_3x3"]
 
@@ -167,7 +167,9 @@ class KFUpsample(PerceptionTransform):
         self.q_pos, self.q_vel = float(q_pos), float(q_vel)
         self.p0_pos, self.p0_vel = float(p0_pos), float(p0_vel)
         self.min_depth = float(min_depth)
-        self._head = 0
+        # 0-d long on the state's device: the ring slot of the current step (a Python int would be
+        # frozen in a CUDA graph of the step, see siglona.graphed)
+        self._head: torch.Tensor | None = None
         self.X = self.P = self.A_buf = self.t_buf = None  # ring buffers, leading dim max_delay + 1
         self.initialised = self.since_reset = self.prev_T = None
 
@@ -211,7 +213,7 @@ class KFUpsample(PerceptionTransform):
         self.initialised = torch.zeros(batch, dtype=torch.bool, device=device)
         self.since_reset = torch.zeros(batch, dtype=torch.long, device=device)
         self.prev_T = T.clone()
-        self._head = 0
+        self._head = torch.zeros((), dtype=torch.long, device=device)
         self._mark_state(batch, device)
 
     def _fuse(self, z, valid, age, restrict=None):
@@ -231,24 +233,24 @@ class KFUpsample(PerceptionTransform):
         P_upd = torch.where(init.unsqueeze(-1), P_upd, self._P0)
         x_next = P_next = None
         for a in range(D, -1, -1):
-            s = (h - a) % L
-            xa, Pa = self.X[s], self.P[s]
+            s = torch.remainder(h - a, L)
+            xa, Pa = ring_get(self.X, s), ring_get(self.P, s)
             at = (use & (k == a))[..., None, None]
             xa = torch.where(at, x_upd, xa)
             Pa = torch.where(at.unsqueeze(-1), P_upd, Pa)
             if a < D:
                 after = (use & (k > a))[..., None, None]
-                xp, Pp = kf_predict(x_next, P_next, self.A_buf[s], self.t_buf[s], self._Q)
+                xp, Pp = kf_predict(x_next, P_next, ring_get(self.A_buf, s), ring_get(self.t_buf, s), self._Q)
                 xa = torch.where(after, xp, xa)
                 Pa = torch.where(after.unsqueeze(-1), Pp, Pa)
-            self.X[s] = xa
-            self.P[s] = Pa
+            ring_put(self.X, s, xa)
+            ring_put(self.P, s, Pa)
             x_next, P_next = xa, Pa
         self.initialised = self.initialised | use
 
     def _write(self, td):
-        x = self.X[self._head]
-        P = self.P[self._head]
+        x = ring_get(self.X, self._head)
+        P = ring_get(self.P, self._head)
         init = self.initialised
         pts = torch.where(init[..., None, None], x[..., :3], torch.zeros_like(x[..., :3]))
         cov = torch.where(init[..., None, None, None], P[..., :3, :3], torch.zeros_like(P[..., :3, :3]))
@@ -268,12 +270,12 @@ class KFUpsample(PerceptionTransform):
         A, t = kf_transition(relative_pose(T, self.prev_T), self.dt)
         self.prev_T = T.clone()
         h_prev = self._head
-        self._head = (h_prev + 1) % self.buffer_len
-        x_new, P_new = kf_predict(self.X[h_prev], self.P[h_prev], A, t, self._Q)
-        self.X[self._head] = x_new
-        self.P[self._head] = P_new
-        self.A_buf[self._head] = A
-        self.t_buf[self._head] = t
+        self._head = torch.remainder(h_prev + 1, self.buffer_len)
+        x_new, P_new = kf_predict(ring_get(self.X, h_prev), ring_get(self.P, h_prev), A, t, self._Q)
+        ring_put(self.X, self._head, x_new)
+        ring_put(self.P, self._head, P_new)
+        ring_put(self.A_buf, self._head, A)
+        ring_put(self.t_buf, self._head, t)
         self.since_reset = self.since_reset + 1
         self._fuse(z, valid, age)
         return self._write(next_tensordict)

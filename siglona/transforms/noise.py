@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 
 from siglona.transforms._geometry import axis_angle_to_matrix
-from siglona.transforms._stateful import PerceptionTransform
+from siglona.transforms._stateful import PerceptionTransform, ring_get, ring_put
 
 __all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_reset", "sigma_noise_step"]
 
@@ -347,7 +347,7 @@ class LowRateMeasurement(PerceptionTransform):
         self.hold = bool(hold)
         self.random_phase = bool(random_phase)
         self.ring_len = self.latency + 1
-        self._head = 0
+        self._head: torch.Tensor | None = None  # 0-d long: the ring slot of the current frame
         self.ring = self.ring_valid = self.since_reset = self.phase = None
         self.out_meas = self.out_valid = self.out_age = self.delivered = None
 
@@ -363,7 +363,7 @@ class LowRateMeasurement(PerceptionTransform):
 
     def _allocate(self, pts, valid):
         batch, device = pts.shape[:-2], pts.device
-        self._head = 0
+        self._head = torch.zeros((), dtype=torch.long, device=device)
         self.ring = pts.unsqueeze(0).repeat((self.ring_len,) + (1,) * pts.ndim)
         self.ring_valid = valid.unsqueeze(0).repeat((self.ring_len,) + (1,) * valid.ndim)
         self.since_reset = torch.zeros(batch, dtype=torch.long, device=device)
@@ -381,8 +381,8 @@ class LowRateMeasurement(PerceptionTransform):
 
     def _emit(self, arrive, age_held):
         """Sets the outputs of this step for the envs in ``arrive`` (and the held/empty others)."""
-        slot = (self._head - self.latency) % self.ring_len
-        meas, meas_valid = self.ring[slot], self.ring_valid[slot]
+        slot = torch.remainder(self._head - self.latency, self.ring_len)
+        meas, meas_valid = ring_get(self.ring, slot), ring_get(self.ring_valid, slot)
         a3 = arrive[..., None, None]
         if self.hold:
             self.out_meas = torch.where(a3, meas, self.out_meas)
@@ -406,9 +406,9 @@ class LowRateMeasurement(PerceptionTransform):
             self._allocate(pts, valid)
             self._emit(self._arrivals(), self.out_age)
             return self._write(next_tensordict)
-        self._head = (self._head + 1) % self.ring_len
-        self.ring[self._head] = pts
-        self.ring_valid[self._head] = valid
+        self._head = torch.remainder(self._head + 1, self.ring_len)
+        ring_put(self.ring, self._head, pts)
+        ring_put(self.ring_valid, self._head, valid)
         self.since_reset = self.since_reset + 1
         age_held = torch.where(self.delivered, self.out_age + 1, self.out_age)
         self._emit(self._arrivals(), age_held)
@@ -422,8 +422,8 @@ class LowRateMeasurement(PerceptionTransform):
             self._emit(self._arrivals(), self.out_age)
             return self._write(tensordict_reset)
         m = self._get_reset_mask(tensordict, batch, device)
-        self.ring[self._head] = torch.where(m[..., None, None], pts, self.ring[self._head])
-        self.ring_valid[self._head] = torch.where(m, valid, self.ring_valid[self._head])
+        ring_put(self.ring, self._head, torch.where(m[..., None, None], pts, ring_get(self.ring, self._head)))
+        ring_put(self.ring_valid, self._head, torch.where(m, valid, ring_get(self.ring_valid, self._head)))
         self.since_reset = torch.where(m, torch.zeros_like(self.since_reset), self.since_reset)
         self.phase = torch.where(m, self._draw_phase(batch, device), self.phase)
         last = (self.out_meas, self.out_valid, self.out_age)
