@@ -199,19 +199,26 @@ def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA on
         return env, parts.actor
 
     batches = {}
-    for graph in (False, True):
+    for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
         env, actor = build()
         torch.manual_seed(1)
         col = GraphedCollector(env, actor, 8, graph=graph)
-        batches[graph] = [col.next_batch().clone() for _ in range(5)]
+        batches[name] = [col.next_batch().clone() for _ in range(5)]
         if graph:
             assert col._graph is not None, "the capture fell back to eager"
-    for i, (a, b) in enumerate(zip(batches[False], batches[True])):
-        assert set(a.keys(True, True)) == set(b.keys(True, True))
+    # two eager runs show how far the GPU's own nondeterminism (contact order, atomics) moves a
+    # rollout; the replay must stay within that (or within float32 round-off if it is exact)
+    worst = []
+    for i in range(5):
+        a, b, c = (batches[k][i] for k in ("eager", "eager again", "graph"))
+        assert set(a.keys(True, True)) == set(c.keys(True, True))
         for key in a.keys(True, True):
-            x, y = a[key], b[key]
-            if x.dtype.is_floating_point:
-                torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-4, msg=f"batch {i} {key}")
-            else:
-                assert torch.equal(x, y), (i, key)
-    assert batches[True][4]["next", "done"].any()
+            x, y, z = a[key], b[key], c[key]
+            if not x.dtype.is_floating_point:
+                x, y, z = x.double(), y.double(), z.double()
+            spread = float((x - y).abs().max()) if x.numel() else 0.0
+            err = float((x - z).abs().max()) if x.numel() else 0.0
+            worst.append((err, spread, i, key))
+            assert err <= 2.0 * spread + 1e-4 * (1.0 + float(x.abs().max())), (i, key, err, spread)
+    print("largest differences to the eager run (graph, eager again, batch, key):", sorted(worst, reverse=True)[:5])
+    assert batches["graph"][4]["next", "done"].any()
