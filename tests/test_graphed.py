@@ -56,7 +56,7 @@ def test_hand_over_puts_a_rebound_state_back_into_its_tensor():
         hand.restore()
 
 
-def _build(extra=()):
+def _build(extra=(), with_parts=False):
     from siglona.config import to_container
     from siglona.modules import build_policy
     from siglona.pipeline import make_siglona_env
@@ -72,7 +72,7 @@ def _build(extra=()):
     for t in parts.primers:
         env.append_transform(t)
     env.set_seed(5)
-    return env, parts.actor
+    return (env, parts) if with_parts else (env, parts.actor)
 
 
 @pytest.mark.parametrize("extra", [["perception.history.compile=false"], ["perception.history.compile=true"],
@@ -173,6 +173,30 @@ def test_ppo_checks_the_graphed_rollout_options():
         PPO(env, parts, PPOConfig(cudagraph_rollout=True, cudagraph_policy=True), progress=False)
     with pytest.raises(ValueError, match="cudagraph_rollout needs a CUDA device"):
         PPO(env, parts, PPOConfig(cudagraph_rollout=True), progress=False)
+
+
+def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
+    """PPO.train with the collector that algo.cudagraph_rollout makes (here without a graph, on
+    the CPU): GAE, the update and the observation statistics take its batches as TorchRL's."""
+    from siglona.ppo import PPO, PPOConfig
+
+    env, parts = _build(with_parts=True)
+    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, max_iterations=3, compile=False), run_dir=tmp_path,
+              progress=False)
+    made = []
+
+    def graphed_collector():
+        made.append(GraphedCollector(env, ppo.rollout_policy, ppo.cfg.steps_per_env, graph=False))
+        return made[-1]
+
+    monkeypatch.setattr(ppo, "make_collector", graphed_collector)
+    before = [p.detach().clone() for p in ppo.loss.parameters()]
+    logs = {}
+    ppo.train(on_iteration=lambda p, l: logs.update(l))
+    assert made and made[0].batches == 3 and ppo.iteration == 3
+    assert logs["frames"] == 3 * 16 * 4 and all(torch.isfinite(torch.tensor(v)) for k, v in logs.items()
+                                                 if isinstance(v, float))
+    assert any(not torch.equal(a, b.detach()) for a, b in zip(before, ppo.loss.parameters()))
 
 
 @requires_cuda
