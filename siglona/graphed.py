@@ -24,7 +24,8 @@ What a graph needs from the env, and how this module gets or checks it:
   the last step every attribute that the rollout rebound is copied back into the tensor it held
   before (captured too) and the attribute is set back to it.
 * **Python state.** A Python number that the step changes (a ring index kept as an ``int``) would
-  be frozen at its capture value. The eager warm-up batches compare every number attribute before
+  be frozen at its capture value, and so would a TensorDict attribute the step replaces. The
+  eager warm-up batches compare every number attribute (and which TensorDicts are held) before
   and after; if one changed, the collector says so (naming it) and collects eagerly.
 
 :meth:`GraphedCollector.rollout_eager` runs the same rollout (and the same state hand-over)
@@ -42,7 +43,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-__all__ = ["GraphedCollector", "tensor_state", "number_state", "generators"]
+__all__ = ["GraphedCollector", "tensor_state", "python_state", "generators"]
 
 # objects of these packages are walked into for state (the env, its transforms and the policy)
 _WALK_PACKAGES = ("siglona", "torchrl", "tensordict.nn")
@@ -97,13 +98,17 @@ def tensor_state(roots) -> list[tuple[object, object, torch.Tensor, str]]:
     return found
 
 
-def number_state(roots) -> dict[str, object]:
-    """Every Python number (bool, int, float) reachable from ``roots``, by path."""
+def python_state(roots) -> dict[str, object]:
+    """What a graph cannot carry from one replay to the next, by path: every Python number (bool,
+    int, float) reachable from ``roots``, and the identity of every TensorDict held there (the
+    hand-over does not walk into them, so one rebound by the step would be read stale)."""
     found = {}
 
     def visit(owner, key, value, path):
         if isinstance(value, numbers.Number) and not isinstance(value, torch.Tensor):
             found[path] = value
+        elif isinstance(value, TensorDictBase):
+            found[path] = ("TensorDict", id(value))
 
     _walk(roots, visit)
     return found
@@ -255,11 +260,12 @@ class GraphedCollector:
 
     # -- the graph --------------------------------------------------------------------------------
     def _check_numbers(self, before: dict):
-        after = number_state(self._roots)
+        after = python_state(self._roots)
         changed = sorted(p for p, v in after.items() if p in before and before[p] != v)
         if changed:
-            raise RuntimeError("graphed collection: a rollout changed the Python numbers "
-                               f"{', '.join(changed[:6])}; a graph would freeze them (keep them as tensors)")
+            raise RuntimeError("graphed collection: a rollout changed the Python numbers or rebound the "
+                               f"TensorDicts {', '.join(changed[:6])}; a graph would freeze them (keep "
+                               "state in tensor attributes)")
 
     def _capture(self):
         from .envs.sim import WarpSim
@@ -299,7 +305,7 @@ class GraphedCollector:
             self.batches += 1
             return self._batch
         if not self.graph_enabled or self.batches < self.warmup:
-            before = number_state(self._roots) if self.graph_enabled else None
+            before = python_state(self._roots) if self.graph_enabled else None
             batch = self.rollout_eager()
             if before is not None and self.batches > 1:
                 try:

@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torch import nn
 
-from siglona.graphed import GraphedCollector, _StateHandOver, generators, number_state, tensor_state
+from siglona.graphed import GraphedCollector, _StateHandOver, generators, python_state, tensor_state
 
 from _dummy_env import requires_cuda
 
@@ -36,7 +36,8 @@ def test_walker_finds_tensors_numbers_and_generators_in_nested_state():
     assert "env.parts[0].x" in paths and "env.parts[1]['y']" in paths
     assert any(p.startswith("env.mod") and p.endswith("['weight']") for p in paths)
     assert not any("z" in p for p in paths)
-    assert number_state(roots)["env.parts[0].n"] == 4
+    state = python_state(roots)
+    assert state["env.parts[0].n"] == 4 and state["env.data"] == ("TensorDict", id(outer.data))
     assert generators(roots, "cpu") == [inner.gen]
 
 
@@ -138,11 +139,13 @@ def test_a_python_number_changed_by_the_rollout_turns_the_graph_off():
 
     def bump(td, _step=env.base_env._step):
         holder.head += 1
+        holder.cache = TensorDict({}, [])  # a TensorDict replaced each step: stale in a replay
         return _step(td)
 
     env.base_env._step = bump
     col.batches = 1
-    with pytest.warns(UserWarning, match=r"_probe\.head.*collecting eagerly"):
+    holder.cache = TensorDict({}, [])
+    with pytest.warns(UserWarning, match=r"_probe\.cache, .*_probe\.head.*collecting eagerly"):
         batch = col.next_batch()
     assert not col.graph_enabled and batch.shape == (16, 4)
 
