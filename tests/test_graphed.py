@@ -176,6 +176,9 @@ def test_ppo_checks_the_graphed_rollout_options():
         PPO(env, parts, PPOConfig(cudagraph_rollout=True, cudagraph_policy=True), progress=False)
     with pytest.raises(ValueError, match="cudagraph_rollout needs a CUDA device"):
         PPO(env, parts, PPOConfig(cudagraph_rollout=True), progress=False)
+    env.sync_free_reset = False
+    with pytest.raises(ValueError, match="set env.sync_free_reset=true"):
+        PPO(env, parts, PPOConfig(cudagraph_rollout=True), progress=False)
 
 
 def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
