@@ -3,7 +3,8 @@
 ``python benchmarks/tcn_impl.py [--device cuda] [--batch 32768] [--json out.json]``
 
 Rows: the long-window TCN (10 steps, channels [32, 32, 32], kernel 5) as ``Conv1d`` (cuDNN /
-oneDNN) and as stacked-tap matrix products, each with ``matmul_precision`` highest and high
+oneDNN), as stacked-tap matrix products, and as those products at only the steps the last output
+reads (``last``), each with ``matmul_precision`` highest and high
 (TF32), eager and under ``torch.compile``; and the actor MLP [512, 256, 128] for scale. Each
 row: forward without gradients (collection) and forward + backward in train mode (one PPO
 minibatch), ms per call and the ratio to the first row measured in the same run.
@@ -75,7 +76,7 @@ def main(argv=None):
         print(json.dumps(r), flush=True)
 
     for compiled in (False,) if args.no_compile else (False, True):
-        for impl in ("conv", "gemm"):
+        for impl in ("conv", "gemm", "last"):
             for prec in ("highest", "high"):
                 torch.set_float32_matmul_precision(prec)
                 torch.manual_seed(0)

@@ -653,7 +653,7 @@ def test_tcn_gemm_equals_conv_with_gradients(T):
     tcn = TCN(7, [16, 12, 12], kernel_size=5, dropout=0.0, convs_per_block=2).double()
     x = torch.randn(3, 4, T, 7, dtype=torch.float64, requires_grad=True)
     grads = {}
-    for impl in ("conv", "gemm"):
+    for impl in ("conv", "gemm", "last"):
         tcn.impl = impl
         tcn.zero_grad()
         x.grad = None
@@ -661,15 +661,47 @@ def test_tcn_gemm_equals_conv_with_gradients(T):
         seq = tcn.forward_sequence(x)
         (y.square().sum() + seq.sin().sum()).backward()
         grads[impl] = (y.detach(), seq.detach(), x.grad.clone(), [p.grad.clone() for p in tcn.parameters()])
-    (y0, s0, gx0, gp0), (y1, s1, gx1, gp1) = grads["conv"], grads["gemm"]
-    torch.testing.assert_close(y1, y0, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(s1, s0, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(gx1, gx0, rtol=1e-12, atol=1e-12)
-    for a, b in zip(gp1, gp0):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    y0, s0, gx0, gp0 = grads["conv"]
+    for impl in ("gemm", "last"):  # "last": forward() computes only the steps its output needs
+        y1, s1, gx1, gp1 = grads[impl]
+        torch.testing.assert_close(y1, y0, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(s1, s0, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(gx1, gx0, rtol=1e-12, atol=1e-12)
+        for a, b in zip(gp1, gp0):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     assert TCN(7, [8], impl="auto")._use_gemm(torch.zeros(1, 2, 7)) is False  # CPU input: conv
     with pytest.raises(ValueError, match="impl"):
         TCN(7, [8], impl="fft")
+
+
+def test_tcn_last_computes_only_the_steps_the_last_output_reads():
+    """impl="last" with the SigLoMa setting: the steps each convolution computes, counted by hand
+    from the dilations (1, 2, 4) and kernel 5: block 3 needs its output at 9 only, so its first
+    convolution at 9, 5, 1; block 2 its output at 1, 5, 9 and so its first convolution at the odd
+    steps; block 1 its output at the odd steps, which read every input step."""
+    tcn = TCN(21, [32, 32, 32], kernel_size=5, impl="last")
+    _, whole, plan = tcn._plan(10, torch.device("cpu"))
+    steps = [table.shape[0] for _, convs, _ in plan for table in convs]
+    assert whole and steps == [10, 5, 5, 3, 3, 1] and sum(steps) == 27
+    assert [p for p, _, _ in plan] == [list(range(10)), [1, 3, 5, 7, 9], [1, 5, 9]]
+    # a window longer than the receptive field (57): the oldest steps are never read
+    first, whole, _ = tcn._plan(60, torch.device("cpu"))
+    assert not whole and int(first.min()) == 60 - 57
+
+
+def test_tcn_last_under_torch_compile():
+    """The compiled loss and policy call the TCN under torch.compile: before an eager call has built
+    a window's index tables it takes the full products, after it the pruned ones; both equal eager."""
+    torch.manual_seed(0)
+    tcn = TCN(5, [8, 8], kernel_size=3, dropout=0.0, impl="last")
+    x = torch.randn(4, 6, 5)
+    ref = TCN(5, [8, 8], kernel_size=3, dropout=0.0, impl="conv")
+    ref.load_state_dict(tcn.state_dict())
+    torch.testing.assert_close(torch.compile(tcn)(x), ref(x), rtol=1e-5, atol=1e-6)
+    assert not tcn._plans  # compiled first: no tables built while compiling
+    tcn(x)
+    torch._dynamo.reset()
+    torch.testing.assert_close(torch.compile(tcn)(x), ref(x), rtol=1e-5, atol=1e-6)
 
 
 def _gru_batch(parts, B=6, T=8, seed=0):

@@ -21,8 +21,8 @@ is an error):
 ``activation``                    ``elu`` (also relu, tanh, silu, gelu, leaky_relu)
 ``tcn``                           ``{channels: [32,32,32], kernel_size: 5, dropout: 0.1,
                                   convs_per_block: 2, impl: auto}``; ``impl``: ``auto``
-                                  (gemm on CUDA, conv elsewhere) | ``conv`` | ``gemm``, see
-                                  :class:`siglona.modules.TCN`
+                                  (gemm on CUDA; on CPU last, conv for sequences) | ``conv``
+                                  | ``gemm`` | ``last``, see :class:`siglona.modules.TCN`
 ``mlp_encoder_hidden``            long-window MLP of ``mlp``, [128, 32]
 ``short_encoder_hidden``          short-window MLP, [] = flatten (default)
 ``gru``                           ``{hidden_size: 32, num_layers: 1, backend: scan}``;

@@ -6,12 +6,18 @@ followed by the activation and dropout; a 1x1 convolution maps the block input t
 block's channels for the residual when they differ; the activation follows the sum.
 (Weight normalisation of the original paper is left out.)
 
-Two computations of the same network (same parameters, same results): ``impl="conv"`` runs each
-layer as ``Conv1d`` on ``[N, C, T]``; ``impl="gemm"`` keeps ``[N, T, C]`` and runs each causal
-convolution as one matrix product over its stacked taps (taps that only ever read the left
-padding of a short window are skipped). ``"auto"`` (the default) picks ``gemm`` for CUDA inputs,
-where cuDNN's 1-D convolutions of these small sizes cost layout conversions, and ``conv`` elsewhere
-(oneDNN's convolution is the faster one on CPU). ``benchmarks/tcn_impl.py`` times both.
+Three computations of the same network (same parameters, same results up to float round-off):
+``impl="conv"`` runs each layer as ``Conv1d`` on ``[N, C, T]``; ``impl="gemm"`` keeps ``[N, T, C]``
+and runs each causal convolution as one matrix product over its stacked taps (taps that only ever
+read the left padding of a short window are skipped). ``"auto"`` (the default) picks ``gemm`` for
+CUDA inputs, where cuDNN's 1-D convolutions of these small sizes cost layout conversions, and
+``conv`` elsewhere (oneDNN's convolution is the faster one on CPU). ``impl="last"`` is ``gemm``
+whose :meth:`forward` computes only the time steps the last output depends on: with the SigLoMa
+setting (10 steps, dilations 1, 2, 4, kernel 5) 27 of the 60 step-convolutions, 45 % of them
+(``forward_sequence`` computes every step). ``"auto"`` uses it for :meth:`forward` on the CPU,
+where it measured 2.0x (forward) and 2.3x (forward + backward) faster than ``gemm`` and 2.4x /
+2.7x faster than ``conv`` (``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``); on
+CUDA it is opt-in until a GPU times it. ``benchmarks/tcn_impl.py`` times all three.
 
 Input ``[*B, T, F]`` (time second to last, any number of leading batch dims). :meth:`forward`
 returns the feature of the last time step ``[*B, C_last]``; :meth:`forward_sequence` returns
@@ -135,7 +141,7 @@ class TCN(nn.Module):
         impl: ``"auto"``, ``"conv"`` or ``"gemm"``: how the layers are computed (module docstring).
     """
 
-    IMPLS = ("auto", "conv", "gemm")
+    IMPLS = ("auto", "conv", "gemm", "last")
 
     def __init__(
         self,
@@ -172,6 +178,7 @@ class TCN(nn.Module):
             blocks.append(TemporalBlock(c_in, c_out, kernel_size, 2**i, dropout, activation, convs_per_block))
             c_in = c_out
         self.blocks = nn.Sequential(*blocks)
+        self._plans: dict = {}  # impl="last": (T, device) -> the positions each layer computes
 
     @property
     def out_features(self) -> int:
@@ -183,7 +190,78 @@ class TCN(nn.Module):
         return 1 + self.convs_per_block * (self.kernel_size - 1) * (2 ** len(self.channels) - 1)
 
     def _use_gemm(self, x: torch.Tensor) -> bool:
-        return self.impl == "gemm" or (self.impl == "auto" and x.is_cuda)
+        return self.impl in ("gemm", "last") or (self.impl == "auto" and x.is_cuda)
+
+    def _plan(self, T: int, device: torch.device):
+        """``impl="last"``: which time steps each convolution must compute for the last output.
+
+        Walking back from step ``T - 1``: a convolution's output at ``p`` reads its input at
+        ``p - (k - 1 - j) d`` (``j`` over the taps, steps below 0 are the zero padding), and a
+        block's output at ``p`` also reads the block input at ``p`` (the residual). Per block:
+        the steps of its input, and for each convolution the steps it computes with the
+        ``[steps, k]`` table of rows of its input to read (the extra last row is zeros)."""
+        T = int(T)  # a traced shape (torch.jit.trace, export) is a tensor
+        key = (T, str(device))
+        plan = self._plans.get(key)
+        if plan is not None:
+            return plan
+        k = self.kernel_size
+        need, blocks = [T - 1], []
+        for b in reversed(range(len(self.channels))):
+            d = 2**b
+            outs = []
+            cur = need
+            for _ in range(self.convs_per_block):
+                outs.insert(0, cur)
+                cur = sorted({p - (k - 1 - j) * d for p in cur for j in range(k) if p - (k - 1 - j) * d >= 0})
+            block_in = sorted(set(cur) | set(need))
+            blocks.insert(0, (block_in, outs, d))
+            need = block_in
+        plan = []
+        for block_in, outs, d in blocks:
+            convs, src = [], block_in
+            for out in outs:
+                row = {p: i for i, p in enumerate(src)}
+                table = [[row[p - (k - 1 - j) * d] if p - (k - 1 - j) * d >= 0 else len(src) for j in range(k)]
+                         for p in out]
+                convs.append(torch.tensor(table, dtype=torch.long, device=device))
+                src = out
+            res = torch.tensor([block_in.index(p) for p in outs[-1]], dtype=torch.long, device=device)
+            plan.append((block_in, convs, res))
+        first = torch.tensor(blocks[0][0], dtype=torch.long, device=device)
+        plan = (first, len(blocks[0][0]) == T, plan)
+        self._plans[key] = plan
+        return plan
+
+    def _last_ok(self, x: torch.Tensor) -> bool:
+        """Whether :meth:`forward` takes the ``last`` computation. Not under a trace (the export's:
+        the cached index tables would make the traced graphs differ between calls), and under
+        ``torch.compile`` only once an eager call has built the tables of this window."""
+        if not (self.impl == "last" or (self.impl == "auto" and not x.is_cuda)) or torch.jit.is_tracing():
+            return False
+        return not torch.compiler.is_compiling() or (int(x.shape[-2]), str(x.device)) in self._plans
+
+    def _run_last(self, x: torch.Tensor) -> torch.Tensor:
+        """``[N, T, F]`` -> ``[N, C_last]``: the last step's feature, computing only the steps it
+        depends on (``impl="last"``; the same network as the other two)."""
+        first, whole, plan = self._plan(x.shape[-2], x.device)
+        y = x if whole else x.index_select(-2, first)
+        for block, (_, convs, res) in zip(self.blocks, plan):
+            h, i = y, 0
+            for layer in block.net:
+                if isinstance(layer, _CausalConv1d):
+                    zero = h.new_zeros(h.shape[0], 1, h.shape[-1])
+                    taps = torch.cat([h, zero], dim=1)[:, convs[i]]  # [N, steps, k, C_in]
+                    w = layer.weight.permute(0, 2, 1).reshape(layer.out_channels, -1)
+                    h = F.linear(taps.flatten(-2), w, layer.bias)
+                    i += 1
+                else:
+                    h = layer(h)
+            r = y.index_select(1, res)
+            if isinstance(block.downsample, nn.Conv1d):
+                r = F.linear(r, block.downsample.weight.squeeze(-1), block.downsample.bias)
+            y = block.out_act(h + r)
+        return y[:, -1]
 
     def _run(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, T, F]`` -> ``[N, T, C_last]`` by either computation."""
@@ -208,5 +286,8 @@ class TCN(nn.Module):
         """``[*B, T, F]`` -> ``[*B, C_last]``, the feature of the last time step."""
         self._check(x)
         lead = x.shape[:-2]
-        y = self._run(x.reshape(-1, x.shape[-2], x.shape[-1]))
+        flat = x.reshape(-1, x.shape[-2], x.shape[-1])
+        if self._last_ok(flat):
+            return self._run_last(flat).reshape(*lead, self.out_features)
+        y = self._run(flat)
         return y[:, -1].reshape(*lead, self.out_features)
