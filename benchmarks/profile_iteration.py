@@ -127,7 +127,7 @@ def main(argv=None):
         col = graphed["col"] = GraphedCollector(env, actor, algo.steps_per_env)
         for _ in range(col.warmup + 1):  # the eager warm-up, then the capture and its first replay
             col.next_batch()
-        state_graph = "captured" if col._graph is not None else "capture failed: eager"
+        state_graph = "captured" if col.captured else "capture failed: eager"
         regions.append((f"graphed rollout ({state_graph})", collect_graphed, 5))
     name = torch.cuda.get_device_name(dev) if torch.device(dev).type == "cuda" else "cpu"
     out = {"device": name, "num_envs": n, "compile": args.compile, "overrides": args.set, "regions": {}}

@@ -43,7 +43,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-__all__ = ["GraphedCollector", "tensor_state", "python_state", "generators"]
+__all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "generators"]
 
 # objects of these packages are walked into for state (the env, its transforms and the policy)
 _WALK_PACKAGES = ("siglona", "torchrl", "tensordict.nn")
@@ -85,48 +85,7 @@ def _walk(roots, visit):
                 stack.append((value, sub))
 
 
-def tensor_state(roots) -> list[tuple[object, object, torch.Tensor, str]]:
-    """Every tensor held by an attribute, dict entry or list item reachable from ``roots``
-    (``[(name, object), ...]``): ``(owner, key, tensor, path)``."""
-    found = []
-
-    def visit(owner, key, value, path):
-        if isinstance(value, torch.Tensor) and not isinstance(owner, tuple):
-            found.append((owner, key, value, path))
-
-    _walk(roots, visit)
-    return found
-
-
-def python_state(roots) -> dict[str, object]:
-    """What a graph cannot carry from one replay to the next, by path: every Python number (bool,
-    int, float) reachable from ``roots``, and the identity of every TensorDict held there (the
-    hand-over does not walk into them, so one rebound by the step would be read stale)."""
-    found = {}
-
-    def visit(owner, key, value, path):
-        if isinstance(value, numbers.Number) and not isinstance(value, torch.Tensor):
-            found[path] = value
-        elif isinstance(value, TensorDictBase):
-            found[path] = ("TensorDict", id(value))
-
-    _walk(roots, visit)
-    return found
-
-
-def generators(roots, device_type: str = "cuda") -> list[torch.Generator]:
-    """The distinct ``torch.Generator`` objects of ``device_type`` reachable from ``roots``."""
-    found: dict[int, torch.Generator] = {}
-
-    def visit(owner, key, value, path):
-        if isinstance(value, torch.Generator) and value.device.type == device_type:
-            found[id(value)] = value
-
-    _walk(roots, visit)
-    return list(found.values())
-
-
-def _objects(roots, cls):
+def _objects(roots, cls) -> list[tuple[object, object, object, str]]:
     """``(owner, key, obj, path)`` for every instance of ``cls`` reachable from ``roots``."""
     found = []
 
@@ -136,6 +95,38 @@ def _objects(roots, cls):
 
     _walk(roots, visit)
     return found
+
+
+def tensor_state(roots) -> list[tuple[object, object, torch.Tensor, str]]:
+    """Every tensor held by an attribute, dict entry or list item reachable from ``roots``
+    (``[(name, object), ...]``): ``(owner, key, tensor, path)`` (tuples cannot be rebound)."""
+    return [e for e in _objects(roots, torch.Tensor) if not isinstance(e[0], tuple)]
+
+
+def python_state(roots) -> dict[str, object]:
+    """What a graph cannot carry from one replay to the next, by path: every Python number (bool,
+    int, float) reachable from ``roots``, and the identity of every TensorDict held there (the
+    hand-over does not walk into them, so one rebound by the step would be read stale)."""
+    found = {p: v for _, _, v, p in _objects(roots, numbers.Number) if not isinstance(v, torch.Tensor)}
+    found.update({p: ("TensorDict", id(v)) for _, _, v, p in _objects(roots, TensorDictBase)})
+    return found
+
+
+def generators(roots, device_type: str = "cuda") -> list[torch.Generator]:
+    """The distinct ``torch.Generator`` objects of ``device_type`` reachable from ``roots``."""
+    gens = {id(g): g for _, _, g, _ in _objects(roots, torch.Generator) if g.device.type == device_type}
+    return list(gens.values())
+
+
+def check_graphable(env, graph: bool = True) -> None:
+    """The errors of ``algo.cudagraph_rollout`` for ``env``: partial resets that read nothing on the
+    host (``env.sync_free_reset=true``), and with ``graph`` a CUDA device."""
+    sync_free = getattr(env, "_sync_free", None)
+    if not (callable(sync_free) and sync_free()):
+        raise ValueError("algo.cudagraph_rollout needs partial resets without host reads: set "
+                         "env.sync_free_reset=true (a flat done group of a siglona env)")
+    if graph and torch.device(env.device).type != "cuda":
+        raise ValueError(f"algo.cudagraph_rollout needs a CUDA device, the env is on {env.device}")
 
 
 def _get(owner, key):
@@ -197,13 +188,8 @@ class GraphedCollector:
         if int(warmup) < 2:
             raise ValueError(f"warmup must be >= 2 (the first eager batch allocates the state, the second "
                              f"checks that no Python number changes), got {warmup}")
+        check_graphable(env, graph)
         self.device = torch.device(env.device)
-        if graph and self.device.type != "cuda":
-            raise ValueError(f"algo.cudagraph_rollout needs a CUDA device, the env is on {self.device}")
-        sync_free = getattr(env, "_sync_free", None)
-        if not (callable(sync_free) and sync_free()):
-            raise ValueError("algo.cudagraph_rollout needs partial resets without host reads: set "
-                             "env.sync_free_reset=true (a flat done group of a siglona env)")
         self.exploration_type = ExplorationType.RANDOM if exploration_type is None else exploration_type
         self.graph_enabled, self.warmup = bool(graph), int(warmup)
         self._roots = [("env", env), ("policy", policy)]
@@ -324,6 +310,11 @@ class GraphedCollector:
         warnings.warn(f"algo.cudagraph_rollout: the rollout cannot be replayed as a CUDA graph "
                       f"({type(err).__name__}: {str(err)[:400]}); collecting eagerly")
         self.graph_enabled = False
+
+    @property
+    def captured(self) -> bool:
+        """Whether the batches are graph replays (False during the warm-up and after a fallback)."""
+        return self._graph is not None
 
     def __iter__(self):
         while True:

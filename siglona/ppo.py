@@ -189,12 +189,9 @@ class PPO:
                                  "algo.cudagraph_policy false")
             if self.recurrent:
                 raise ValueError("algo.cudagraph_rollout does not support recurrent (gru) policies yet")
-            sync_free = getattr(env, "_sync_free", None)
-            if not (callable(sync_free) and sync_free()):
-                raise ValueError("algo.cudagraph_rollout needs partial resets without host reads: set "
-                                 "env.sync_free_reset=true")
-            if torch.device(self.device).type != "cuda":
-                raise ValueError(f"algo.cudagraph_rollout needs a CUDA device, the env is on {self.device}")
+            from .graphed import check_graphable
+
+            check_graphable(env)
         if cfg.cudagraph_policy and torch.device(self.device).type != "cuda":
             raise ValueError(f"algo.cudagraph_policy needs a CUDA device, the env is on {self.device}")
         self._compiled_ok = False  # set once the first compiled minibatch ran

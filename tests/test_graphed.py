@@ -235,7 +235,7 @@ def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA on
         col = GraphedCollector(env, actor, 8, graph=graph)
         batches[name] = [col.next_batch().clone() for _ in range(5)]
         if graph:
-            assert col._graph is not None, "the capture fell back to eager"
+            assert col.captured, "the capture fell back to eager"
     # two eager runs show how far the GPU's own nondeterminism (contact order, atomics) moves a
     # rollout; the replay must stay within that (or within float32 round-off if it is exact)
     worst = []

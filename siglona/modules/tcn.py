@@ -15,8 +15,9 @@ CUDA inputs, where cuDNN's 1-D convolutions of these small sizes cost layout con
 whose :meth:`forward` computes only the time steps the last output depends on: with the SigLoMa
 setting (10 steps, dilations 1, 2, 4, kernel 5) 27 of the 60 step-convolutions, 45 % of them
 (``forward_sequence`` computes every step). ``"auto"`` uses it for :meth:`forward` on the CPU,
-where it measured 2.0x (forward) and 2.3x (forward + backward) faster than ``gemm`` and 2.4x /
-2.7x faster than ``conv`` (``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``); on
+where it measured 2.0x (forward) and 2.3x (forward + backward) faster than ``gemm`` and 1.7x /
+2.9x faster than ``conv``, all at the default ``matmul_precision=high``
+(``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``); on
 CUDA it is opt-in until a GPU times it. ``benchmarks/tcn_impl.py`` times all three.
 
 Input ``[*B, T, F]`` (time second to last, any number of leading batch dims). :meth:`forward`
@@ -84,8 +85,18 @@ class _CausalConv1d(nn.Conv1d):
         xp = F.pad(x, (0, 0, pad, 0)) if pad else x
         taps = [xp[..., (j - j0) * d:(j - j0) * d + T, :] for j in range(j0, k)]
         taps = taps[0] if len(taps) == 1 else torch.cat(taps, dim=-1)
-        w = self.weight[:, :, j0:].permute(0, 2, 1).reshape(self.out_channels, -1)
-        return F.linear(taps, w, self.bias)
+        return F.linear(taps, self._tap_weight(j0), self.bias)
+
+    def forward_rows(self, x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """The convolution at chosen output steps (``TCN(impl="last")``): ``x`` [N, S_in, C_in]
+        holds some input steps, ``table`` [S_out, k] the row of ``x`` that each output step reads
+        at each tap (``S_in``: the zero padding) -> [N, S_out, C_out]."""
+        taps = F.pad(x, (0, 0, 0, 1))[:, table]  # [N, S_out, k, C_in], the added last row zeros
+        return F.linear(taps.flatten(-2), self._tap_weight(0), self.bias)
+
+    def _tap_weight(self, j0: int) -> torch.Tensor:
+        """The weight of taps ``j0..k-1`` as one matrix [C_out, (k - j0) C_in], tap-major."""
+        return self.weight[:, :, j0:].permute(0, 2, 1).reshape(self.out_channels, -1)
 
 
 class TemporalBlock(nn.Module):
@@ -121,11 +132,22 @@ class TemporalBlock(nn.Module):
         y = x
         for layer in self.net:
             y = layer.forward_ntc(y) if isinstance(layer, _CausalConv1d) else layer(y)
+        return self.out_act(y + self._residual(x))
+
+    def forward_rows(self, x: torch.Tensor, tables, res: torch.Tensor) -> torch.Tensor:
+        """The block at chosen output steps (``TCN(impl="last")``): ``x`` [N, S_in, C_in] some
+        input steps, ``tables`` one per convolution (:meth:`_CausalConv1d.forward_rows`), ``res``
+        the rows of ``x`` at the output steps -> [N, S_out, C_out]."""
+        y, convs = x, iter(tables)
+        for layer in self.net:
+            y = layer.forward_rows(y, next(convs)) if isinstance(layer, _CausalConv1d) else layer(y)
+        return self.out_act(y + self._residual(x.index_select(1, res)))
+
+    def _residual(self, x: torch.Tensor) -> torch.Tensor:
+        """The residual path on ``[N, T, C_in]``: the 1x1 convolution as a matrix product, or ``x``."""
         if isinstance(self.downsample, nn.Conv1d):
-            res = F.linear(x, self.downsample.weight.squeeze(-1), self.downsample.bias)
-        else:
-            res = x
-        return self.out_act(y + res)
+            return F.linear(x, self.downsample.weight.squeeze(-1), self.downsample.bias)
+        return x
 
 
 class TCN(nn.Module):
@@ -247,20 +269,7 @@ class TCN(nn.Module):
         first, whole, plan = self._plan(x.shape[-2], x.device)
         y = x if whole else x.index_select(-2, first)
         for block, (_, convs, res) in zip(self.blocks, plan):
-            h, i = y, 0
-            for layer in block.net:
-                if isinstance(layer, _CausalConv1d):
-                    zero = h.new_zeros(h.shape[0], 1, h.shape[-1])
-                    taps = torch.cat([h, zero], dim=1)[:, convs[i]]  # [N, steps, k, C_in]
-                    w = layer.weight.permute(0, 2, 1).reshape(layer.out_channels, -1)
-                    h = F.linear(taps.flatten(-2), w, layer.bias)
-                    i += 1
-                else:
-                    h = layer(h)
-            r = y.index_select(1, res)
-            if isinstance(block.downsample, nn.Conv1d):
-                r = F.linear(r, block.downsample.weight.squeeze(-1), block.downsample.bias)
-            y = block.out_act(h + r)
+            y = block.forward_rows(y, convs, res)
         return y[:, -1]
 
     def _run(self, x: torch.Tensor) -> torch.Tensor:

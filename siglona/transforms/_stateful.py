@@ -16,7 +16,7 @@ def ring_get(buf: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
 
 def ring_put(buf: torch.Tensor, slot: torch.Tensor, value: torch.Tensor) -> None:
     """``buf[slot] = value`` for a 0-d long ``slot``, in place, without a host read."""
-    buf.index_copy_(0, slot.reshape(1), value.unsqueeze(0).to(buf.dtype))
+    buf.index_copy_(0, slot.reshape(1), value.unsqueeze(0))
 
 
 class PerceptionTransform(Transform):

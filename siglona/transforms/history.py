@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 
-from siglona.transforms._stateful import PerceptionTransform
+from siglona.transforms._stateful import PerceptionTransform, ring_get, ring_put
 
 __all__ = ["HistoryStack", "history_step", "history_reset"]
 
@@ -51,7 +51,7 @@ def history_step(rings, firsts, longs, count, head, frames, short_off, long_off,
     if strided:  # the long window moves on at the step after each multiple of the stride
         shift = (torch.remainder(count, long_stride) == (1 % long_stride))[..., None, None]
     for i, (ring, f) in enumerate(zip(rings, frames)):
-        ring.index_copy_(0, head.view(1), f.unsqueeze(0))
+        ring_put(ring, head, f)
         if strided:
             long, cur = longs[i], f.unsqueeze(-2)
             new_longs.append(torch.where(shift, torch.cat([long[..., 1:, :], cur], -2),
@@ -69,8 +69,7 @@ def history_reset(rings, firsts, longs, count, head, frames, mask, short_off, lo
     count = torch.where(mask, torch.zeros_like(count), count)
     new_firsts, new_longs = [], []
     for i, (ring, first, f) in enumerate(zip(rings, firsts, frames)):
-        slot = head.view(1)
-        ring.index_copy_(0, slot, torch.where(m, f, ring.index_select(0, slot).squeeze(0)).unsqueeze(0))
+        ring_put(ring, head, torch.where(m, f, ring_get(ring, head)))
         new_firsts.append(torch.where(m, f, first))
         if strided:
             long = longs[i]

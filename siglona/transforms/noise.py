@@ -36,9 +36,8 @@ def sigma_noise_step(pts, valid, ring, ring_valid, head, since_reset, delay_step
     else:
         noisy = pts
     L = ring.shape[0]
-    h = head.reshape(1)  # index_copy_: ring[head] = ... with a tensor index would read it on the host
-    ring.index_copy_(0, h, noisy.unsqueeze(0))
-    ring_valid.index_copy_(0, h, valid.unsqueeze(0))
+    ring_put(ring, head, noisy)  # ring[head] = ... with a tensor index would read it on the host
+    ring_put(ring_valid, head, valid)
     since_reset = since_reset + 1
     if L > 1:
         off = torch.minimum(delay_steps, since_reset)
@@ -79,9 +78,8 @@ def sigma_noise_reset(pts, valid, mask, scale, rotvec, delay, interval, frame_sc
         noisy = shape_noise(pts, valid, frame_scale, axis_angle_to_matrix(frame_rotvec))
     else:
         noisy = shape_noise(pts, valid, episode_scale, episode_rot)
-    h = head.reshape(1)  # the current slot, without reading the head on the host
-    ring.index_copy_(0, h, torch.where(m3, noisy, ring.index_select(0, h)[0]).unsqueeze(0))
-    ring_valid.index_copy_(0, h, torch.where(mask, valid, ring_valid.index_select(0, h)[0]).unsqueeze(0))
+    ring_put(ring, head, torch.where(m3, noisy, ring_get(ring, head)))  # the current slot
+    ring_put(ring_valid, head, torch.where(mask, valid, ring_get(ring_valid, head)))
     held = torch.where(m3, noisy, held)
     held_valid = torch.where(mask, valid, held_valid)
     return episode_scale, episode_rot, delay_steps, countdown, since_reset, held, held_valid
