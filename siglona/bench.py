@@ -125,7 +125,14 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
         with tempfile.TemporaryDirectory() as tmp:
             ppo = PPO(env, parts, algo, run_dir=tmp, progress=False)
             logs = {}
-            ppo.train(on_iteration=lambda p, l: logs.update(l))  # the last iteration's rates
+            def seen(p, log, name=f"{task}{suffix}"):  # the last iteration's rates; each one printed as it
+                logs.update(log)  # comes, so that a run cut short keeps what it measured
+                print(f"{nworld} worlds, {name} iteration {len(seen.its) + 1}: collect "
+                      f"{log.get('fps_collect', float('nan')):.4g}, iteration {log.get('fps', float('nan')):.4g} "
+                      "env-steps/s", flush=True)
+                seen.its.append(log)
+            seen.its = []
+            ppo.train(on_iteration=seen)
         if f"{task}_collect{suffix}" in rows:
             out[f"{task}_collect{suffix}"] = logs.get("fps_collect", float("nan"))
         if f"{task}_ppo{suffix}" in rows:
@@ -168,6 +175,7 @@ def main(argv=None):
                        if args.compile_at and n not in args.compile_at else set())
         if "physics" in here:
             r["physics"] = bench_physics(n, args.device, steps)
+            print(f"{n} worlds, physics: {r['physics']:.4g} steps/s", flush=True)
         for task in ("loco", "siglona"):
             if here & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
                        f"{task}_tf_compile", f"{task}_collect_compile"}:
