@@ -191,12 +191,13 @@ def main(argv=None):
                 json.dump({"device": name, "overrides": args.set, "results": results}, f, indent=2)
     extra = f"; {' '.join(args.set)}" if args.set else ""
     print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run{extra})")
-    head = f"{'row':<21}" + "".join(f"{n:>22}" for n in nworlds)
+    w = max(len(r) for r in ALL_ROWS) + 1  # the longest row name (siglona_collect_compile) and a space
+    head = f"{'row':<{w}}" + "".join(f"{n:>22}" for n in nworlds)
     print(head)
     for row in ALL_ROWS:
         if row not in rows:
             continue
-        line = f"{row:<21}"
+        line = f"{row:<{w}}"
         for n in nworlds:
             v = results[n].get(row)
             p = results[n].get("physics")
