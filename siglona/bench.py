@@ -116,6 +116,7 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     algo.max_iterations = iterations
     algo.save_every = 10**9
+    algo.print_every = 1
     import tempfile
 
     variants = [("", False)] if rows & {f"{task}_collect", f"{task}_ppo"} else []
@@ -123,16 +124,12 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     for suffix, compiled in variants:
         algo.compile = algo.compile_policy = compiled
         with tempfile.TemporaryDirectory() as tmp:
-            ppo = PPO(env, parts, algo, run_dir=tmp, progress=False)
+            # PPO's one line per iteration (fps, collect_fps) on stdout as it comes, so that a run cut
+            # short keeps what it measured (a progress bar instead where stderr is a terminal)
+            print(f"{nworld} worlds, {task}{suffix}: {iterations} PPO iterations", flush=True)
+            ppo = PPO(env, parts, algo, run_dir=tmp, progress=True)
             logs = {}
-            def seen(p, log, name=f"{task}{suffix}"):  # the last iteration's rates; each one printed as it
-                logs.update(log)  # comes, so that a run cut short keeps what it measured
-                print(f"{nworld} worlds, {name} iteration {len(seen.its) + 1}: collect "
-                      f"{log.get('fps_collect', float('nan')):.4g}, iteration {log.get('fps', float('nan')):.4g} "
-                      "env-steps/s", flush=True)
-                seen.its.append(log)
-            seen.its = []
-            ppo.train(on_iteration=seen)
+            ppo.train(on_iteration=lambda p, l: logs.update(l))  # the last iteration's rates
         if f"{task}_collect{suffix}" in rows:
             out[f"{task}_collect{suffix}"] = logs.get("fps_collect", float("nan"))
         if f"{task}_ppo{suffix}" in rows:

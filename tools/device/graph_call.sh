@@ -8,9 +8,8 @@ timeout ${TEST_S:-200} python -m pytest -x -q -s -p no:cacheprovider tests/test_
   | filt | tail -60 > $OUT/graph_test.txt
 echo "== graph test exit $? at $(el)s" >> $L
 tail -3 $OUT/graph_test.txt >> $L
-ALL="task.compile_reset=true task.compile_controller=true perception.noise.compile=true perception.blind_spot.compile=true perception.history.compile=true"
 NWORLD=${NWORLD:-8192} ROWS=${ROWS:-"physics siglona_collect_compile siglona_ppo_compile"} ITERS=${ITERS:-5} \
-  SETS=${SETS:-"defaults|$ALL env.sync_free_reset=true algo.cudagraph_rollout=true|policy.tcn.impl=last"} \
+  SETS=${SETS:-"defaults|$SPEED_OPTS env.sync_free_reset=true algo.cudagraph_rollout=true|policy.tcn.impl=last"} \
   LIMIT=${LIMIT:-330} bash "$(dirname "$0")/speed_options.sh"
 # each set's bench output (a failed capture's warning names its first error) comes back too
 mkdir -p $OUT/options && for f in /tmp/options/*.txt; do tail -c 20000 "$f" > $OUT/options/$(basename "$f"); done

@@ -12,8 +12,7 @@ source "$(dirname "$0")/common.sh"
 LIMIT=${LIMIT:-500}
 NWORLD=${NWORLD:-8192}
 ROWS=${ROWS:-physics siglona_tf siglona_collect_compile siglona_ppo_compile}
-ALL="task.compile_reset=true task.compile_controller=true perception.noise.compile=true perception.blind_spot.compile=true perception.history.compile=true"
-SETS=${SETS:-"defaults|$ALL|task.compile_reset=true|task.compile_controller=true|perception.history.compile=true|env.sync_free_reset=true $ALL|task.compile_mode=reduce-overhead"}
+SETS=${SETS:-"defaults|$SPEED_OPTS|task.compile_reset=true|task.compile_controller=true|perception.history.compile=true|env.sync_free_reset=true $SPEED_OPTS|task.compile_mode=reduce-overhead"}
 IFS='|' read -ra sets <<< "$SETS"
 mkdir -p /tmp/options
 for i in "${!sets[@]}"; do
