@@ -680,28 +680,73 @@ def test_tcn_last_computes_only_the_steps_the_last_output_reads():
     convolution at 9, 5, 1; block 2 its output at 1, 5, 9 and so its first convolution at the odd
     steps; block 1 its output at the odd steps, which read every input step."""
     tcn = TCN(21, [32, 32, 32], kernel_size=5, impl="last")
-    _, whole, plan = tcn._plan(10, torch.device("cpu"))
-    steps = [table.shape[0] for _, convs, _ in plan for table in convs]
-    assert whole and steps == [10, 5, 5, 3, 3, 1] and sum(steps) == 27
+    first, plan = tcn._plan(10)
+    steps = [rows.n_out for _, convs, _ in plan for rows in convs]
+    assert first == 0 and steps == [10, 5, 5, 3, 3, 1] and sum(steps) == 27
     assert [p for p, _, _ in plan] == [list(range(10)), [1, 3, 5, 7, 9], [1, 5, 9]]
+    # block 2's convolutions read the odd steps, dilation 2 = one row apart: its first computes
+    # every odd step (tap j reads 4 - j rows back: output 1 reads four rows of padding), its
+    # second every other one of them, 1, 5 and 9
+    assert tuple(plan[1][1][0]) == (4, 0, (0, 1, 2, 3, 4), 1, 5)
+    assert tuple(plan[1][1][1]) == (4, 0, (0, 1, 2, 3, 4), 2, 3)
+    # block 1's second convolution: the odd steps (every second row) from all ten
+    assert plan[0][1][1].stride == 2 and plan[0][2] == (1, 10, 2)
     # a window longer than the receptive field (57): the oldest steps are never read
-    first, whole, _ = tcn._plan(60, torch.device("cpu"))
-    assert not whole and int(first.min()) == 60 - 57
+    first, _ = tcn._plan(60)
+    assert first == 60 - 57
+
+
+@pytest.mark.parametrize("T,kernel,convs,levels", [(10, 5, 2, 3), (13, 3, 1, 4), (7, 2, 3, 2), (9, 1, 2, 3),
+                                                    (1, 5, 2, 3), (64, 5, 2, 3), (20, 4, 2, 5)])
+def test_tcn_last_equals_a_numpy_reference(T, kernel, convs, levels):
+    """impl="last" against the TCN written out in float64 NumPy, every step, every tap, from the
+    definition (causal dilated convolutions, ELU, residual): the last output, for settings whose
+    progressions of steps differ (kernels 1-5, windows shorter and longer than the field)."""
+    torch.manual_seed(2)
+    channels = [6 + i for i in range(levels)]
+    tcn = TCN(3, channels, kernel_size=kernel, dropout=0.0, convs_per_block=convs, impl="last").double()
+    x = torch.randn(4, T, 3, dtype=torch.float64)
+
+    def elu(v):
+        return np.where(v > 0, v, np.expm1(np.minimum(v, 0)))
+
+    h = x.numpy()  # [N, T, C]
+    for block in tcn.blocks:
+        y = h
+        for layer in block.net:
+            if not isinstance(layer, torch.nn.Conv1d):
+                y = elu(y) if isinstance(layer, torch.nn.ELU) else y
+                continue
+            W, b, d = layer.weight.detach().numpy(), layer.bias.detach().numpy(), layer.dilation[0]
+            out = np.tile(b, (y.shape[0], T, 1))
+            for t in range(T):
+                for j in range(kernel):
+                    s = t - (kernel - 1 - j) * d
+                    if s >= 0:
+                        out[:, t] += y[:, s] @ W[:, :, j].T
+            y = out
+        if isinstance(block.downsample, torch.nn.Conv1d):
+            res = h @ block.downsample.weight.detach().numpy()[:, :, 0].T + block.downsample.bias.detach().numpy()
+        else:
+            res = h
+        h = elu(y + res)
+    np.testing.assert_allclose(tcn(x).detach().numpy(), h[:, -1], rtol=1e-10, atol=1e-12)
 
 
 def test_tcn_last_under_torch_compile():
-    """The compiled loss and policy call the TCN under torch.compile: before an eager call has built
-    a window's index tables it takes the full products, after it the pruned ones; both equal eager."""
+    """The compiled loss and policy call the TCN under torch.compile: the pruned products compile
+    (their plan is Python of the window length) and equal eager, forward and gradients."""
     torch.manual_seed(0)
     tcn = TCN(5, [8, 8], kernel_size=3, dropout=0.0, impl="last")
-    x = torch.randn(4, 6, 5)
+    x = torch.randn(4, 6, 5, requires_grad=True)
     ref = TCN(5, [8, 8], kernel_size=3, dropout=0.0, impl="conv")
     ref.load_state_dict(tcn.state_dict())
-    torch.testing.assert_close(torch.compile(tcn)(x), ref(x), rtol=1e-5, atol=1e-6)
-    assert not tcn._plans  # compiled first: no tables built while compiling
-    tcn(x)
-    torch._dynamo.reset()
-    torch.testing.assert_close(torch.compile(tcn)(x), ref(x), rtol=1e-5, atol=1e-6)
+    y = torch.compile(tcn)(x)
+    assert 6 in tcn._plans  # built while compiling
+    torch.testing.assert_close(y, ref(x), rtol=1e-5, atol=1e-6)
+    (gx,) = torch.autograd.grad(y.square().sum(), x)
+    (gr,) = torch.autograd.grad(ref(x).square().sum(), x)
+    torch.testing.assert_close(gx, gr, rtol=1e-5, atol=1e-6)
 
 
 def _gru_batch(parts, B=6, T=8, seed=0):

@@ -14,11 +14,13 @@ CUDA inputs, where cuDNN's 1-D convolutions of these small sizes cost layout con
 ``conv`` elsewhere (oneDNN's convolution is the faster one on CPU). ``impl="last"`` is ``gemm``
 whose :meth:`forward` computes only the time steps the last output depends on: with the SigLoMa
 setting (10 steps, dilations 1, 2, 4, kernel 5) 27 of the 60 step-convolutions, 45 % of them
-(``forward_sequence`` computes every step). ``"auto"`` uses it for :meth:`forward` on the CPU,
-where it measured 2.0x (forward) and 2.3x (forward + backward) faster than ``gemm`` and 1.7x /
-2.9x faster than ``conv``, all at the default ``matmul_precision=high``
-(``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``); on
-CUDA it is opt-in until a GPU times it. ``benchmarks/tcn_impl.py`` times all three.
+(``forward_sequence`` computes every step). Each tap reads a strided slice of its input's steps
+(the steps of a block of dilation ``d`` are evenly spaced), so the gradient is a strided copy, not
+an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on the CPU, where it measured 2.4x
+(forward) and 2.4x (forward + backward) faster than ``gemm`` and 2.1x / 2.4x faster than
+``conv``, all at the default ``matmul_precision=high`` (``benchmarks/tcn_impl.py --device cpu
+--no-compile --batch 4096``, 2 cores); on CUDA it is opt-in until a GPU times it.
+``benchmarks/tcn_impl.py`` times all three.
 
 Input ``[*B, T, F]`` (time second to last, any number of leading batch dims). :meth:`forward`
 returns the feature of the last time step ``[*B, C_last]``; :meth:`forward_sequence` returns
@@ -40,6 +42,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -87,16 +90,55 @@ class _CausalConv1d(nn.Conv1d):
         taps = taps[0] if len(taps) == 1 else torch.cat(taps, dim=-1)
         return F.linear(taps, self._tap_weight(j0), self.bias)
 
-    def forward_rows(self, x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    def forward_rows(self, x: torch.Tensor, rows: "_RowConv") -> torch.Tensor:
         """The convolution at chosen output steps (``TCN(impl="last")``): ``x`` [N, S_in, C_in]
-        holds some input steps, ``table`` [S_out, k] the row of ``x`` that each output step reads
-        at each tap (``S_in``: the zero padding) -> [N, S_out, C_out]."""
-        taps = F.pad(x, (0, 0, 0, 1))[:, table]  # [N, S_out, k, C_in], the added last row zeros
-        return F.linear(taps.flatten(-2), self._tap_weight(0), self.bias)
+        holds some input steps, ``rows`` (:class:`_RowConv`) which rows of ``x`` each tap reads,
+        as strided slices -> [N, S_out, C_out]."""
+        xp = F.pad(x, (0, 0, rows.pad, 0)) if rows.pad else x
+        n, r = rows.n_out, rows.stride
+        taps = [xp[:, s:s + (n - 1) * r + 1:r] for s in rows.starts]
+        taps = taps[0] if len(taps) == 1 else torch.cat(taps, dim=-1)
+        return F.linear(taps, self._tap_weight(rows.j0), self.bias)
 
     def _tap_weight(self, j0: int) -> torch.Tensor:
         """The weight of taps ``j0..k-1`` as one matrix [C_out, (k - j0) C_in], tap-major."""
         return self.weight[:, :, j0:].permute(0, 2, 1).reshape(self.out_channels, -1)
+
+
+def _progression(steps: list[int], d: int) -> tuple[int, int, int]:
+    """``steps`` (sorted, all congruent mod ``d``) as ``(first, stride in rows of d, count)``;
+    an error if they are not evenly spaced (the plan of ``TCN(impl="last")`` relies on it)."""
+    stride = (steps[1] - steps[0]) // d if len(steps) > 1 else 1
+    if steps != list(range(steps[0], steps[0] + len(steps) * stride * d, stride * d)):
+        raise AssertionError(f"TCN plan: steps {steps} are not a progression of stride {d}k")
+    return steps[0], stride, len(steps)
+
+
+class _RowConv(NamedTuple):
+    """One causal convolution of ``TCN(impl="last")`` at some output steps, as strided slices of
+    its input's rows: after ``pad`` zero rows are put in front, tap ``j0 + i`` reads rows
+    ``starts[i] + stride * r`` for ``r < n_out`` (taps below ``j0`` read only zero padding)."""
+
+    pad: int
+    j0: int
+    starts: tuple[int, ...]
+    stride: int
+    n_out: int
+
+    @classmethod
+    def between(cls, src: list[int], out: list[int], d: int, k: int) -> "_RowConv":
+        """The slices for computing steps ``out`` from the input rows at steps ``src`` (both
+        progressions congruent mod the dilation ``d``; a step below 0 is zero padding)."""
+        s0, s_stride, _ = _progression(src, d)
+        o0, o_stride, n = _progression(out, d)
+        if s_stride != 1 and len(src) > 1:
+            raise AssertionError(f"TCN plan: input steps {src} skip steps of stride {d}")
+        stride = o_stride
+        # tap j reads step p - (k - 1 - j) d, the row (p - (k - 1 - j) d - s0) / d of the input
+        rows = [(o0 - (k - 1 - j) * d - s0) // d for j in range(k)]
+        j0 = next(j for j in range(k) if rows[j] + (n - 1) * stride >= 0)
+        pad = max(0, -rows[j0])
+        return cls(pad, j0, tuple(r + pad for r in rows[j0:]), stride, n)
 
 
 class TemporalBlock(nn.Module):
@@ -134,14 +176,14 @@ class TemporalBlock(nn.Module):
             y = layer.forward_ntc(y) if isinstance(layer, _CausalConv1d) else layer(y)
         return self.out_act(y + self._residual(x))
 
-    def forward_rows(self, x: torch.Tensor, tables, res: torch.Tensor) -> torch.Tensor:
+    def forward_rows(self, x: torch.Tensor, convs, res: tuple[int, int, int]) -> torch.Tensor:
         """The block at chosen output steps (``TCN(impl="last")``): ``x`` [N, S_in, C_in] some
-        input steps, ``tables`` one per convolution (:meth:`_CausalConv1d.forward_rows`), ``res``
-        the rows of ``x`` at the output steps -> [N, S_out, C_out]."""
-        y, convs = x, iter(tables)
+        input steps, ``convs`` one :class:`_RowConv` per convolution, ``res`` the rows of ``x`` at
+        the output steps as ``(start, stop, stride)`` -> [N, S_out, C_out]."""
+        y, rows = x, iter(convs)
         for layer in self.net:
-            y = layer.forward_rows(y, next(convs)) if isinstance(layer, _CausalConv1d) else layer(y)
-        return self.out_act(y + self._residual(x.index_select(1, res)))
+            y = layer.forward_rows(y, next(rows)) if isinstance(layer, _CausalConv1d) else layer(y)
+        return self.out_act(y + self._residual(x[:, res[0]:res[1]:res[2]]))
 
     def _residual(self, x: torch.Tensor) -> torch.Tensor:
         """The residual path on ``[N, T, C_in]``: the 1x1 convolution as a matrix product, or ``x``."""
@@ -200,7 +242,7 @@ class TCN(nn.Module):
             blocks.append(TemporalBlock(c_in, c_out, kernel_size, 2**i, dropout, activation, convs_per_block))
             c_in = c_out
         self.blocks = nn.Sequential(*blocks)
-        self._plans: dict = {}  # impl="last": (T, device) -> the positions each layer computes
+        self._plans: dict = {}  # impl="last": window length T -> the steps each layer computes
 
     @property
     def out_features(self) -> int:
@@ -214,25 +256,28 @@ class TCN(nn.Module):
     def _use_gemm(self, x: torch.Tensor) -> bool:
         return self.impl in ("gemm", "last") or (self.impl == "auto" and x.is_cuda)
 
-    def _plan(self, T: int, device: torch.device):
+    def _plan(self, T: int) -> tuple[int, list[tuple[list[int], list[_RowConv], tuple[int, int, int]]]]:
         """``impl="last"``: which time steps each convolution must compute for the last output.
 
         Walking back from step ``T - 1``: a convolution's output at ``p`` reads its input at
         ``p - (k - 1 - j) d`` (``j`` over the taps, steps below 0 are the zero padding), and a
-        block's output at ``p`` also reads the block input at ``p`` (the residual). Per block:
-        the steps of its input, and for each convolution the steps it computes with the
-        ``[steps, k]`` table of rows of its input to read (the extra last row is zeros)."""
+        block's output at ``p`` also reads the block input at ``p`` (the residual). Every set of
+        steps in a block of dilation ``d`` is an arithmetic progression of stride ``d`` (its
+        output's, which the next block reads, of stride ``2 d``), all steps congruent to ``T - 1``
+        mod ``d``: each tap then reads a strided slice of its input's rows (a view; its gradient
+        a strided copy, not the scatter-add of an index). Returns the first input step the
+        network reads (earlier ones are never read) and per block: its input's steps, one
+        :class:`_RowConv` per convolution, and the rows of its input at its output steps as
+        ``(start, stop, stride)``. Pure Python of ``T`` (so ``torch.compile`` can build it)."""
         T = int(T)  # a traced shape (torch.jit.trace, export) is a tensor
-        key = (T, str(device))
-        plan = self._plans.get(key)
+        plan = self._plans.get(T)
         if plan is not None:
             return plan
         k = self.kernel_size
         need, blocks = [T - 1], []
         for b in reversed(range(len(self.channels))):
             d = 2**b
-            outs = []
-            cur = need
+            outs, cur = [], need
             for _ in range(self.convs_per_block):
                 outs.insert(0, cur)
                 cur = sorted({p - (k - 1 - j) * d for p in cur for j in range(k) if p - (k - 1 - j) * d >= 0})
@@ -243,31 +288,25 @@ class TCN(nn.Module):
         for block_in, outs, d in blocks:
             convs, src = [], block_in
             for out in outs:
-                row = {p: i for i, p in enumerate(src)}
-                table = [[row[p - (k - 1 - j) * d] if p - (k - 1 - j) * d >= 0 else len(src) for j in range(k)]
-                         for p in out]
-                convs.append(torch.tensor(table, dtype=torch.long, device=device))
+                convs.append(_RowConv.between(src, out, d, k))
                 src = out
-            res = torch.tensor([block_in.index(p) for p in outs[-1]], dtype=torch.long, device=device)
-            plan.append((block_in, convs, res))
-        first = torch.tensor(blocks[0][0], dtype=torch.long, device=device)
-        plan = (first, len(blocks[0][0]) == T, plan)
-        self._plans[key] = plan
+            first, stride, n = _progression(outs[-1], d)
+            start = (first - block_in[0]) // d
+            plan.append((block_in, convs, (start, start + (n - 1) * stride + 1, stride)))
+        plan = (blocks[0][0][0], plan)
+        self._plans[T] = plan
         return plan
 
     def _last_ok(self, x: torch.Tensor) -> bool:
-        """Whether :meth:`forward` takes the ``last`` computation. Not under a trace (the export's:
-        the cached index tables would make the traced graphs differ between calls), and under
-        ``torch.compile`` only once an eager call has built the tables of this window."""
-        if not (self.impl == "last" or (self.impl == "auto" and not x.is_cuda)) or torch.jit.is_tracing():
-            return False
-        return not torch.compiler.is_compiling() or (int(x.shape[-2]), str(x.device)) in self._plans
+        """Whether :meth:`forward` takes the ``last`` computation (not under a trace: the export's
+        graph then holds every step, as ``gemm``)."""
+        return (self.impl == "last" or (self.impl == "auto" and not x.is_cuda)) and not torch.jit.is_tracing()
 
     def _run_last(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, T, F]`` -> ``[N, C_last]``: the last step's feature, computing only the steps it
         depends on (``impl="last"``; the same network as the other two)."""
-        first, whole, plan = self._plan(x.shape[-2], x.device)
-        y = x if whole else x.index_select(-2, first)
+        first, plan = self._plan(x.shape[-2])
+        y = x[:, first:] if first else x
         for block, (_, convs, res) in zip(self.blocks, plan):
             y = block.forward_rows(y, convs, res)
         return y[:, -1]
