@@ -321,6 +321,16 @@ class PPO:
         self._compiled_ok = True
         return out
 
+    def _minibatch_keys(self) -> list:
+        """What the loss reads of a minibatch once GAE has run: the actor's and the critic's inputs
+        at the step (observations, recurrent states), the action and its log-probability, the
+        advantage, the value target and the old value. The rest of a batch (the next step's
+        observations, the policy's own outputs, the transforms' bookkeeping) stays out of the
+        replay buffer, where every key is copied in once and gathered in every minibatch."""
+        tk = self.loss.tensor_keys
+        keys = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
+        return list(dict.fromkeys(keys + [tk.advantage, tk.value_target, tk.value]))
+
     def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active in the minibatches
         (train mode) and off in collection and GAE; the observation statistics are updated after
@@ -331,6 +341,7 @@ class PPO:
             self.gae(batch)
         self._train_mode(True)
         data = batch if self.recurrent else batch.reshape(-1)
+        data = data.select(*self._minibatch_keys(), strict=False)
         self.buffer.empty()
         self.buffer.extend(data)
         sums: dict[str, torch.Tensor] = {}

@@ -493,6 +493,41 @@ def test_compiled_recurrent_loss_gives_the_eager_update():
             progress=False)
 
 
+@pytest.mark.parametrize("encoder", ["tcn", "gru"])
+def test_replay_buffer_keeps_only_what_the_loss_reads(encoder):
+    """The update stores only the loss's inputs in the replay buffer (no next-step observations,
+    no policy outputs), and that changes nothing: the same losses and weights, bit for bit, as an
+    update that stores the whole batch (same seed: same minibatches, same dropout masks)."""
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    extra = {"gru": {"hidden_size": 16}} if encoder == "gru" else {}
+    parts_a, parts_b = _policy(encoder, n=8, **extra), _policy(encoder, n=8, **extra)
+    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
+    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
+    env = _env_for(parts_a, 8)
+    with torch.no_grad():
+        batch = env.rollout(8, parts_a.rollout_policy, break_when_any_done=False)
+    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
+    lean = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_lean", progress=False)
+    full = PPO(env, parts_b, PPOConfig(**base), run_dir="/tmp/siglona_test_full", progress=False)
+    everything = list(batch.keys(True, True)) + ["advantage", "value_target", "state_value"]
+    full._minibatch_keys = lambda: everything
+    torch.manual_seed(1)
+    logs_a = lean._update(batch.clone())
+    stored = set(lean.buffer[:1].keys(True, True))
+    torch.manual_seed(1)
+    logs_b = full._update(batch.clone())
+    assert ("next", "reward") in set(full.buffer[:1].keys(True, True))
+    assert not any(isinstance(k, tuple) and k[0] == "next" for k in stored)
+    assert {"action", "action_log_prob", "advantage", "value_target", "state_value"} <= stored
+    assert len(stored) < len(everything) // 2, sorted(map(str, stored))
+    for k in ("loss_objective", "loss_critic"):
+        torch.testing.assert_close(logs_a[k], logs_b[k], rtol=0, atol=0)
+    for (name, a), b in zip(lean.actor.state_dict().items(), full.actor.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+
+
 def test_dropout_only_in_the_update():
     """The TCN's dropout (table 6: 0.1) is off while collecting and in GAE, on in the minibatch
     updates: PPO switches the networks themselves (torchrl's loss module does not own them as
