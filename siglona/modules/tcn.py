@@ -84,11 +84,8 @@ class _CausalConv1d(nn.Conv1d):
         reach ``t >= 0`` inside a window of ``T`` steps."""
         T, k, d = x.shape[-2], self.kernel_size[0], self.dilation[0]
         j0 = max(0, k - 1 - (T - 1) // d)  # taps below j0 read only the zero padding
-        pad = (k - 1 - j0) * d
-        xp = F.pad(x, (0, 0, pad, 0)) if pad else x
-        taps = [xp[..., (j - j0) * d:(j - j0) * d + T, :] for j in range(j0, k)]
-        taps = taps[0] if len(taps) == 1 else torch.cat(taps, dim=-1)
-        return F.linear(taps, self._tap_weight(j0), self.bias)
+        # every step from every step: tap j reads rows d apart, starting (j - j0) d into the padding
+        return self.forward_rows(x, _RowConv((k - 1 - j0) * d, j0, tuple((j - j0) * d for j in range(j0, k)), 1, T))
 
     def forward_rows(self, x: torch.Tensor, rows: "_RowConv") -> torch.Tensor:
         """The convolution at chosen output steps (``TCN(impl="last")``): ``x`` [N, S_in, C_in]
@@ -96,7 +93,7 @@ class _CausalConv1d(nn.Conv1d):
         as strided slices -> [N, S_out, C_out]."""
         xp = F.pad(x, (0, 0, rows.pad, 0)) if rows.pad else x
         n, r = rows.n_out, rows.stride
-        taps = [xp[:, s:s + (n - 1) * r + 1:r] for s in rows.starts]
+        taps = [xp[..., s:s + (n - 1) * r + 1:r, :] for s in rows.starts]
         taps = taps[0] if len(taps) == 1 else torch.cat(taps, dim=-1)
         return F.linear(taps, self._tap_weight(rows.j0), self.bias)
 
@@ -110,7 +107,7 @@ def _progression(steps: list[int], d: int) -> tuple[int, int, int]:
     an error if they are not evenly spaced (the plan of ``TCN(impl="last")`` relies on it)."""
     stride = (steps[1] - steps[0]) // d if len(steps) > 1 else 1
     if steps != list(range(steps[0], steps[0] + len(steps) * stride * d, stride * d)):
-        raise AssertionError(f"TCN plan: steps {steps} are not a progression of stride {d}k")
+        raise AssertionError(f"TCN plan: steps {steps} are not evenly spaced by a multiple of {d}")
     return steps[0], stride, len(steps)
 
 
