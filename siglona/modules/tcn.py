@@ -16,10 +16,11 @@ whose :meth:`forward` computes only the time steps the last output depends on: w
 setting (10 steps, dilations 1, 2, 4, kernel 5) 27 of the 60 step-convolutions, 45 % of them
 (``forward_sequence`` computes every step). Each tap reads a strided slice of its input's steps
 (the steps of a block of dilation ``d`` are evenly spaced), so the gradient is a strided copy, not
-an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on the CPU, where it measured 2.4x
-(forward) and 2.4x (forward + backward) faster than ``gemm`` and 2.1x / 2.4x faster than
-``conv``, all at the default ``matmul_precision=high`` (``benchmarks/tcn_impl.py --device cpu
---no-compile --batch 4096``, 2 cores); on CUDA it is opt-in until a GPU times it.
+an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on the CPU, where it measured
+1.7-2.4x (forward) and 1.9-2.4x (forward + backward) faster than ``gemm`` and 1.6-2.1x /
+1.9-2.4x faster than ``conv``, all at the default ``matmul_precision=high`` (four runs of
+``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``, 2 cores); on CUDA it is
+opt-in until a GPU times it.
 ``benchmarks/tcn_impl.py`` times all three.
 
 Input ``[*B, T, F]`` (time second to last, any number of leading batch dims). :meth:`forward`
@@ -130,12 +131,11 @@ class _RowConv(NamedTuple):
         o0, o_stride, n = _progression(out, d)
         if s_stride != 1 and len(src) > 1:
             raise AssertionError(f"TCN plan: input steps {src} skip steps of stride {d}")
-        stride = o_stride
         # tap j reads step p - (k - 1 - j) d, the row (p - (k - 1 - j) d - s0) / d of the input
         rows = [(o0 - (k - 1 - j) * d - s0) // d for j in range(k)]
-        j0 = next(j for j in range(k) if rows[j] + (n - 1) * stride >= 0)
+        j0 = next(j for j in range(k) if rows[j] + (n - 1) * o_stride >= 0)
         pad = max(0, -rows[j0])
-        return cls(pad, j0, tuple(r + pad for r in rows[j0:]), stride, n)
+        return cls(pad, j0, tuple(r + pad for r in rows[j0:]), o_stride, n)
 
 
 class TemporalBlock(nn.Module):
