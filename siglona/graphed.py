@@ -51,6 +51,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from .hostsync import where
+
 __all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "generators", "sync_debug"]
 
 # objects of these packages are walked into for state (the env, its transforms and the policy)
@@ -149,17 +151,15 @@ def check_graphable(env, graph: bool = True) -> None:
 @contextlib.contextmanager
 def sync_debug(device):
     """Torch's sync debug mode (``"warn"``) on a CUDA ``device`` inside: yields a list that gets,
-    for every op that waits for the GPU, the innermost Python frames that ran it (outside torch);
+    for every op that waits for the GPU, the innermost Python frames that ran it (outside torch's
+    own package: tensordict's and torchrl's frames are shown, wherever they are installed);
     other warnings are passed on at the end. On other devices only the listing (nothing warns)."""
     syncs, others = [], []
 
     def shown(message, category, filename, lineno, file=None, line=None):
         if "synchroniz" in str(message):  # torch: "called a synchronizing CUDA operation"
-            names = [(f, f.filename.replace("\\", "/")) for f in traceback.extract_stack()[:-1]]
-            stack = [f for f, n in names if "/torch/" not in n
-                     and not n.endswith(("/warnings.py", "/graphed.py", "/contextlib.py"))]
-            syncs.append(" <- ".join(f"{f.filename.rsplit('site-packages/', 1)[-1]}:{f.lineno} ({f.name})"
-                                     for f in reversed(stack[-3:])))
+            # the rollout's own lines in this module stay: they say which call of it waited
+            syncs.append(where(traceback.extract_stack()[:-1], 5, drop=("/warnings.py", "/contextlib.py")))
         else:
             others.append((message, category, filename, lineno))
 
@@ -395,8 +395,9 @@ class GraphedCollector:
                 if self.batches > 1:
                     self._check_numbers(before)
                 if syncs:
+                    more = f"; {len(syncs) - 1} more: {'; '.join(syncs[1:])}" if len(syncs) > 1 else ""
                     raise RuntimeError(f"ops of the rollout wait for the GPU (torch's sync debug mode), "
-                                       f"at {'; '.join(syncs)[:400]}")
+                                       f"at {syncs[0]}{more}"[:900])
             except RuntimeError as err:
                 self._give_up(err)
             return batch
@@ -414,7 +415,7 @@ class GraphedCollector:
             seen.add(id(nxt))
         then = "" if first is err else f"; then {type(err).__name__}: {str(err)[:200]}"
         warnings.warn(f"algo.cudagraph_rollout: the rollout cannot be replayed as a CUDA graph "
-                      f"({type(first).__name__}: {str(first)[:400]}{then}); collecting eagerly")
+                      f"({type(first).__name__}: {str(first)[:900]}{then}); collecting eagerly")
         self.graph_enabled = False
 
     @property

@@ -22,6 +22,7 @@ too (``torch.optim.Adam``'s step counts, say) are listed as well; read the frame
 
 from __future__ import annotations
 
+import os
 import traceback
 from dataclasses import dataclass
 
@@ -52,10 +53,28 @@ class HostRead:
         return f"{self.op} at {self.where}"
 
 
+# torch's own package: its dispatch, mode and warning plumbing is left out of the frames shown
+_TORCH_DIR = os.path.join(os.path.dirname(os.path.abspath(torch.__file__)), "")
+
+
+def in_torch(filename: str) -> bool:
+    """Whether ``filename`` lies inside torch's own package. Only that folder counts: tensordict,
+    torchrl and siglona installed in an environment whose path has a folder named ``torch`` in it
+    (``/opt/torch/.venv/lib/.../site-packages/tensordict``) are outside."""
+    return os.path.abspath(filename).startswith(_TORCH_DIR)
+
+
+def where(stack: list[traceback.FrameSummary], depth: int = 4, drop=()) -> str:
+    """The innermost ``depth`` frames of ``stack`` (outermost first, as ``traceback.extract_stack``
+    gives it) outside torch's package and outside files ending with one of ``drop``, innermost
+    first, as ``path:line (function)`` joined by `` <- ``."""
+    keep = [f for f in stack if not in_torch(f.filename) and not f.filename.replace("\\", "/").endswith(tuple(drop))]
+    return " <- ".join(f"{f.filename.replace(os.sep, '/').rsplit('site-packages/', 1)[-1]}:{f.lineno} ({f.name})"
+                       for f in reversed(keep[-depth:]))
+
+
 def _frames(skip: int = 3, depth: int = 4) -> str:
-    stack = traceback.extract_stack()[:-skip]
-    keep = [f for f in stack if "/torch/" not in f.filename.replace("\\", "/")][-depth:]
-    return " <- ".join(f"{f.filename.rsplit('site-packages/', 1)[-1]}:{f.lineno} ({f.name})" for f in reversed(keep))
+    return where(traceback.extract_stack()[:-skip], depth)
 
 
 class HostReads(TorchDispatchMode):

@@ -110,6 +110,36 @@ def test_sync_debug_names_where_an_op_waited_and_passes_other_warnings_on():
     assert len(syncs) == 1 and "waits_for_the_gpu" in syncs[0] and "test_graphed.py" in syncs[0], syncs
 
 
+def _code_at(filename, source, **names):
+    """The functions of ``source`` as if they were defined in the file ``filename``."""
+    space = dict(names)
+    exec(compile(source, filename, "exec"), space)
+    return space
+
+
+def test_sync_debug_shows_libraries_of_an_env_inside_a_folder_named_torch():
+    """The GPU image keeps its packages in /opt/torch/.venv: tensordict's frames there are shown
+    (a filter on "/torch/" in the path hid them, and the thirty-fifth session's H100 run named only
+    the caller of the collector), the frames of torch's own package are not."""
+    import os
+    import warnings
+
+    def waits_for_the_gpu():
+        warnings.warn("called a synchronizing CUDA operation", UserWarning)
+
+    lib = _code_at("/opt/torch/.venv/lib/python3.12/site-packages/tensordict/_td.py",
+                   "def update_(f):\n    return f()\n")
+    plumbing = _code_at(os.path.join(os.path.dirname(torch.__file__), "_tensor.py"),
+                        "def dispatch(f):\n    return f()\n")
+    with sync_debug("cpu") as syncs:
+        lib["update_"](lambda: plumbing["dispatch"](waits_for_the_gpu))
+    assert len(syncs) == 1, syncs
+    frames = syncs[0].split(" <- ")
+    assert frames[0].endswith("(waits_for_the_gpu)"), frames
+    assert "tensordict/_td.py:2 (update_)" in frames, frames
+    assert not any("_tensor.py" in f for f in frames), frames
+
+
 def test_sync_free_resets_merge_without_tensordicts_where():
     """tensordict's ``where(pad=0)`` makes each pad a host scalar, a host-to-device copy that waits
     for the GPU (and breaks a CUDA graph capture): the sync-free reset merges without it, compiled
