@@ -110,9 +110,9 @@ def test_sync_debug_names_where_an_op_waited_and_passes_other_warnings_on():
     assert len(syncs) == 1 and "waits_for_the_gpu" in syncs[0] and "test_graphed.py" in syncs[0], syncs
 
 
-def _code_at(filename, source, **names):
+def _code_at(filename, source):
     """The functions of ``source`` as if they were defined in the file ``filename``."""
-    space = dict(names)
+    space = {}
     exec(compile(source, filename, "exec"), space)
     return space
 

@@ -50,15 +50,19 @@ def test_host_reads_finds_each_kind_of_read_and_nothing_else():
 def test_host_reads_names_library_frames_of_an_env_inside_a_folder_named_torch():
     """A read in tensordict installed under /opt/torch/.venv (the GPU image's path) is named
     there; only torch's own package is left out of the frames."""
-    space = {}
+    import os
+
+    lib, plumbing = {}, {}
     exec(compile("def read(x):\n    return int(x.sum())\n",
-                 "/opt/torch/.venv/lib/python3.12/site-packages/tensordict/base.py", "exec"), space)
+                 "/opt/torch/.venv/lib/python3.12/site-packages/tensordict/base.py", "exec"), lib)
+    exec(compile("def dispatch(f, x):\n    return f(x)\n",
+                 os.path.join(os.path.dirname(torch.__file__), "_tensor.py"), "exec"), plumbing)
     with HostReads() as reads:
-        space["read"](torch.arange(3))
+        plumbing["dispatch"](lib["read"], torch.arange(3))
     assert [r.op for r in reads.found] == ["aten._local_scalar_dense"]
     frames = reads.found[0].where.split(" <- ")
     assert frames[0] == "tensordict/base.py:2 (read)", frames
-    assert "test_host_reads.py" in frames[1] and not any("site-packages/torch/" in f for f in frames), frames
+    assert "test_host_reads.py" in frames[1] and not any("(dispatch)" in f for f in frames), frames
 
 
 def _rollout(env, steps, seed=3):
