@@ -53,7 +53,8 @@ from torch import nn
 
 from .hostsync import where
 
-__all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "generators", "sync_debug"]
+__all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "Identity", "generators",
+           "sync_debug"]
 
 # objects of these packages are walked into for state (the env, its transforms and the policy)
 _WALK_PACKAGES = ("siglona", "torchrl", "tensordict.nn")
@@ -113,6 +114,26 @@ def tensor_state(roots) -> list[tuple[object, object, torch.Tensor, str]]:
     return [e for e in _objects(roots, torch.Tensor) if not isinstance(e[0], tuple)]
 
 
+class Identity:
+    """Equal only to the token of the same object, which it holds alive: a bare ``id`` can be
+    taken by a new object once the old one is freed, and a replaced TensorDict would then look
+    unchanged."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def __eq__(self, other):
+        return isinstance(other, Identity) and other.obj is self.obj
+
+    def __hash__(self):
+        return id(self.obj)
+
+    def __repr__(self):
+        return f"Identity({type(self.obj).__name__} at {id(self.obj):#x})"
+
+
 def python_state(roots) -> dict[str, object]:
     """What a graph cannot carry from one replay to the next, by path: every Python number (bool,
     int, float) reachable from ``roots``, the identity of every TensorDict held there (the
@@ -122,10 +143,10 @@ def python_state(roots) -> dict[str, object]:
     found = {}
     for _, _, v, p in _objects(roots, (numbers.Number, TensorDictBase, dict, list)):
         if isinstance(v, TensorDictBase):
-            found[p] = ("TensorDict", id(v))
+            found[p] = Identity(v)
         elif isinstance(v, (dict, list)):  # replaced by the step: the hand-over follows the old one
             if any(isinstance(x, torch.Tensor) for x in (v.values() if isinstance(v, dict) else v)):
-                found[p] = (type(v).__name__, id(v))
+                found[p] = Identity(v)
         elif not isinstance(v, torch.Tensor):
             found[p] = v
     return found

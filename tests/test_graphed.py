@@ -10,7 +10,8 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torch import nn
 
-from siglona.graphed import GraphedCollector, _StateHandOver, generators, python_state, sync_debug, tensor_state
+from siglona.graphed import (GraphedCollector, Identity, _StateHandOver, generators, python_state, sync_debug,
+                             tensor_state)
 
 from _dummy_env import requires_cuda
 
@@ -37,7 +38,9 @@ def test_walker_finds_tensors_numbers_and_generators_in_nested_state():
     assert any(p.startswith("env.mod") and p.endswith("['weight']") for p in paths)
     assert not any("z" in p for p in paths)
     state = python_state(roots)
-    assert state["env.parts[0].n"] == 4 and state["env.data"] == ("TensorDict", id(outer.data))
+    assert state["env.parts[0].n"] == 4 and state["env.data"] == Identity(outer.data)
+    assert state["env.data"] != Identity(TensorDict({"z": torch.zeros(1)}, []))  # an equal copy is another
+    assert state["env.parts[1]"] == Identity(outer.parts[1])  # a dict that holds tensors
     assert generators(roots, "cpu") == [inner.gen]
 
 
