@@ -178,7 +178,7 @@ def sync_debug(device):
     syncs, others = [], []
 
     def shown(message, category, filename, lineno, file=None, line=None):
-        if "synchroniz" in str(message):  # torch: "called a synchronizing CUDA operation"
+        if "called a synchronizing CUDA operation" in str(message):  # not the mode's own notice
             # the rollout's own lines in this module stay: they say which call of it waited
             syncs.append(where(traceback.extract_stack()[:-1], 5, drop=("/warnings.py", "/contextlib.py")))
         else:

@@ -113,6 +113,20 @@ def test_sync_debug_names_where_an_op_waited_and_passes_other_warnings_on():
     assert len(syncs) == 1 and "waits_for_the_gpu" in syncs[0] and "test_graphed.py" in syncs[0], syncs
 
 
+def test_sync_debug_does_not_count_the_modes_own_notice():
+    """Turning the mode on warns once a process that the mode is a prototype ("... does not yet
+    detect all synchronizing operations"): that is no op of the rollout. It matched a search for
+    "synchroniz" and turned every graph of the thirty-fifth session's H100 off."""
+    import warnings
+
+    notice = ("Synchronization debug mode is a prototype feature and does not yet detect all "
+              "synchronizing operations")
+    with pytest.warns(UserWarning, match="prototype feature"):
+        with sync_debug("cpu") as syncs:
+            warnings.warn(notice, UserWarning)
+    assert syncs == []
+
+
 def _code_at(filename, source):
     """The functions of ``source`` as if they were defined in the file ``filename``."""
     space = {}

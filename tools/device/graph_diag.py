@@ -1,0 +1,112 @@
+"""Where a graphed collector's batches part from the eager ones (CUDA): the test's env and seeds,
+five batches each of
+
+* ``eager``, ``eager again``: eager collection on torch's current stream (the GPU's own spread);
+* ``side``: eager, batches 2-5 on a side stream (as the last warm-up batch runs);
+* ``side+debug``: the same under ``siglona.graphed.sync_debug``;
+* ``graph``: ``GraphedCollector(graph=True)`` (batch 2 the warm-up on the side stream, 3-5 replays).
+
+For each run against ``eager``, per batch: the largest difference of every key, the worst key's
+difference at each step of the batch and how many worlds differ by more than 1e-4. A difference
+that starts at round-off and grows is chaos; one that jumps is a missing ordering or a stale input.
+python tools/device/graph_diag.py [num_envs]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from siglona.config import to_container  # noqa: E402
+from siglona.graphed import GraphedCollector, sync_debug  # noqa: E402
+from siglona.modules import build_policy  # noqa: E402
+from siglona.pipeline import make_siglona_env  # noqa: E402
+
+
+DEV = "cuda" if torch.cuda.is_available() else "cpu"  # cpu: a smoke run of eager runs only
+
+
+def build(num_envs: int):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[
+            f"device={DEV}", f"env.num_envs={num_envs}", "logger.backends=[csv]", "+experiment=siglona",
+            "task.episode_s=0.3", "task.stagger_start=true", "env.sync_free_reset=true",
+            "task.compile=false", "perception.sigma.compile=false"])
+    env = make_siglona_env(cfg, DEV)
+    torch.manual_seed(0)
+    parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+    for t in parts.primers:
+        env.append_transform(t)
+    parts.actor.to(DEV)
+    env.set_seed(5)
+    return env, parts.actor
+
+
+def run(name: str, num_envs: int, n: int = 5):
+    env, actor = build(num_envs)
+    torch.manual_seed(1)
+    col = GraphedCollector(env, actor, 8, graph=name == "graph")
+    side = torch.cuda.Stream() if DEV == "cuda" else None
+    out = []
+    for i in range(n):
+        if name in ("side", "side+debug") and i >= 1:
+            cur = torch.cuda.current_stream()
+            side.wait_stream(cur)
+            ctx = sync_debug("cuda") if name == "side+debug" else contextlib.nullcontext([])
+            with ctx as syncs, torch.cuda.stream(side):
+                b = col.next_batch().clone()
+            cur.wait_stream(side)
+            if syncs:
+                print(f"  {name} batch {i + 1}: {len(syncs)} syncs, first: {syncs[0]}")
+        else:
+            b = col.next_batch().clone()
+        out.append(b)
+    if DEV == "cuda":
+        torch.cuda.synchronize()
+    if name == "graph":
+        print(f"  graph captured: {col.captured}")
+    del col, env, actor
+    return out
+
+
+def compare(ref, other, name):
+    print(f"== {name} against eager")
+    for i, (a, c) in enumerate(zip(ref, other)):
+        rows = []
+        for key in a.keys(True, True):
+            x, z = a[key], c[key]
+            if not x.numel():
+                continue
+            d = (x.double() - z.double()).abs()
+            rows.append((float(d.max()), key, d))
+        rows.sort(key=lambda r: -r[0])
+        err, key, d = rows[0]
+        # [N, T, ...]: per step, the worst world; worlds over 1e-4 at any step
+        per_step = d.flatten(2).amax(-1).amax(0) if d.dim() > 2 else d.amax(0)
+        worlds = int((d.flatten(1).amax(-1) > 1e-4).sum())
+        print(f"  batch {i + 1}: worst {key} {err:.3g}; {worlds} worlds > 1e-4; per step "
+              + " ".join(f"{v:.1e}" for v in per_step.tolist()))
+        print("    next keys: " + "; ".join(f"{k} {e:.2g}" for e, k, _ in rows[1:6]))
+
+
+def main():
+    num_envs = int(sys.argv[1]) if len(sys.argv) > 1 else 64
+    runs = {}
+    names = ("eager", "eager again", "side", "side+debug", "graph") if DEV == "cuda" else ("eager", "eager again")
+    for name in names:
+        print(f"-- {name}", flush=True)
+        runs[name] = run(name, num_envs)
+    for name in names[1:]:
+        compare(runs["eager"], runs[name], name)
+        sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
