@@ -9,7 +9,8 @@ five batches each of
 For each run against ``eager``, per batch: the largest difference of every key, the worst key's
 difference at each step of the batch and how many worlds differ by more than 1e-4. A difference
 that starts at round-off and grows is chaos; one that jumps is a missing ordering or a stale input.
-python tools/device/graph_diag.py [num_envs]
+python tools/device/graph_diag.py [num_envs] [streams]   (streams: eager, side, side+sync, 3 batches,
+and every Warp launch that is not queued on torch's current stream)
 """
 
 from __future__ import annotations
@@ -49,14 +50,52 @@ def build(num_envs: int):
     return env, parts.actor
 
 
+LAUNCHES: dict = {}
+
+
+def watch_warp_streams():
+    """Every Warp launch from here on is checked: the stream Warp queues it on against torch's
+    current stream (a launch elsewhere is not ordered with torch's work on a side stream)."""
+    import traceback
+
+    import warp as wp
+
+    def wrap(fn):
+        def launch(*args, **kwargs):
+            if DEV == "cuda":
+                ts = torch.cuda.current_stream().cuda_stream
+                st = kwargs.get("stream")
+                ws = (st if st is not None else wp.get_stream("cuda:0")).cuda_stream
+                if ws != ts:
+                    k = getattr(args[0], "key", None) or getattr(args[0], "__name__", str(type(args[0])))
+                    where = [f"{f.filename.split('/')[-1]}:{f.lineno}" for f in traceback.extract_stack()[-6:-1]]
+                    LAUNCHES.setdefault((fn.__name__, str(k)), [0, where])[0] += 1
+            return fn(*args, **kwargs)
+        launch.__name__ = fn.__name__
+        return launch
+
+    for name in ("launch", "launch_tiled", "capture_launch"):
+        if hasattr(wp, name):
+            setattr(wp, name, wrap(getattr(wp, name)))
+
+
 def run(name: str, num_envs: int, n: int = 5):
     env, actor = build(num_envs)
     torch.manual_seed(1)
     col = GraphedCollector(env, actor, 8, graph=name == "graph")
     side = torch.cuda.Stream() if DEV == "cuda" else None
+    if name == "side+sync":  # every env step alone on the GPU: a race between streams cannot show
+        step = env.step_and_maybe_reset
+
+        def synced(td):
+            torch.cuda.synchronize()
+            out = step(td)
+            torch.cuda.synchronize()
+            return out
+        env.step_and_maybe_reset = synced
     out = []
     for i in range(n):
-        if name in ("side", "side+debug") and i >= 1:
+        if name in ("side", "side+debug", "side+sync") and i >= 1:
             cur = torch.cuda.current_stream()
             side.wait_stream(cur)
             ctx = sync_debug("cuda") if name == "side+debug" else contextlib.nullcontext([])
@@ -100,9 +139,16 @@ def main():
     num_envs = int(sys.argv[1]) if len(sys.argv) > 1 else 64
     runs = {}
     names = ("eager", "eager again", "side", "side+debug", "graph") if DEV == "cuda" else ("eager", "eager again")
+    n = 5
+    if len(sys.argv) > 2 and sys.argv[2] == "streams":  # which Warp launches leave torch's stream
+        names, n = ("eager", "side", "side+sync"), 3
+        watch_warp_streams()
     for name in names:
         print(f"-- {name}", flush=True)
-        runs[name] = run(name, num_envs)
+        LAUNCHES.clear()
+        runs[name] = run(name, num_envs, n)
+        for (fn, k), (count, where) in sorted(LAUNCHES.items(), key=lambda kv: -kv[1][0])[:12]:
+            print(f"  off torch's stream: {fn} {k} x{count} at {' <- '.join(reversed(where))}")
     for name in names[1:]:
         compare(runs["eager"], runs[name], name)
         sys.stdout.flush()
