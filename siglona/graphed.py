@@ -10,10 +10,11 @@ What a graph needs from the env, and how this module gets or checks it:
 
 * **No host reads in the step path.** The env's partial resets must be the sync-free ones
   (``env.sync_free_reset=true``, see :class:`siglona.envs.batched.SyncFreeReset`; they merge a
-  reset without tensordict's host-made pads). The last warm-up batch runs on the capture's stream
-  under torch's sync debug mode, so an op that still waits for the GPU is named there (and a
-  stream's first-use setup, such as cuBLAS workspaces, happens outside the capture); a failed
-  capture gives one warning that names the first error, and the collector runs eagerly.
+  reset without tensordict's host-made pads). The last warm-up batch runs as the capture will
+  (on its stream, the physics as kernel launches) under torch's sync debug mode, so an op that
+  still waits for the GPU is named there (and a stream's first-use setup, such as cuBLAS
+  workspaces, happens outside the capture); a failed capture gives one warning that names the
+  first error, and the collector runs eagerly.
 * **Physics inside the capture.** :class:`siglona.envs.sim.WarpSim` launches its kernels, not its
   own Warp graphs, while torch captures (a graph cannot be launched into a capturing stream),
   Warp is told of the capture (``wp.capture_begin(external=True)``), and the solver loop runs as
@@ -348,10 +349,16 @@ class GraphedCollector:
                                f"TensorDicts, dicts or lists of tensors {', '.join(changed[:6])}; a graph "
                                "would freeze them (keep state in tensor attributes, update containers in place)")
 
+    def sims(self) -> list:
+        """The distinct ``WarpSim`` objects reachable from the env and the policy."""
+        from .envs.sim import WarpSim
+
+        return list({id(o): o for _, _, o, _ in _objects(self._roots, WarpSim)}.values())
+
     def _capture(self):
         from .envs.sim import WarpSim
 
-        sims = {id(o): o for _, _, o, _ in _objects(self._roots, WarpSim)}
+        sims = self.sims()
         gens = generators(self._roots, "cuda")
         g = torch.cuda.CUDAGraph()
         if gens:
@@ -367,7 +374,7 @@ class GraphedCollector:
         side.wait_stream(current)
         try:
             with self._contexts(), torch.cuda.graph(g, stream=side, capture_error_mode="thread_local"):
-                with WarpSim.external_capture(list(sims.values())):
+                with WarpSim.external_capture(sims):
                     batch, nxt = self._rollout(self._carrier)
                     self._hand_over(nxt)
                     hand.restore()
@@ -389,13 +396,17 @@ class GraphedCollector:
         return self._side
 
     def _last_warm_up(self) -> tuple[TensorDictBase, list[str]]:
-        """The last eager batch, on the stream the capture will use and with torch's sync debug
-        mode on: what a stream sets up on first use (cuBLAS workspaces, Warp's record of the
-        stream) happens here and not inside the capture, and an op that waits for the GPU (which
-        would break the capture) is found here: returns the batch and where such ops were."""
+        """The last eager batch as the capture will run it: on the capture's stream, the physics
+        as kernel launches (:meth:`WarpSim.kernel_launches`, not the sims' own Warp graphs), and
+        with torch's sync debug mode on. What a stream sets up on first use (cuBLAS workspaces,
+        Warp's record of the stream) and any kernel that only the plain solver loop launches is
+        set up here, not inside the capture; an op that waits for the GPU (which would break the
+        capture) is found here: returns the batch and where such ops were."""
+        from .envs.sim import WarpSim
+
         side, current = self._side_stream(), torch.cuda.current_stream(self.device)
         side.wait_stream(current)
-        with sync_debug(self.device) as syncs, torch.cuda.stream(side):
+        with sync_debug(self.device) as syncs, torch.cuda.stream(side), WarpSim.kernel_launches(self.sims()):
             batch = self.rollout_eager()
         current.wait_stream(side)
         return batch, list(dict.fromkeys(syncs))

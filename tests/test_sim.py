@@ -1,5 +1,7 @@
 """WarpSim on Warp's CPU device against MuJoCo's C engine."""
 
+import contextlib
+
 import mujoco
 import numpy as np
 import pytest
@@ -167,3 +169,33 @@ def test_parallel_compile_leaves_the_state_alone(converged_model, sim):
 def test_compile_workers_validated():
     with pytest.raises(ValueError, match="compile_workers"):
         SimConfig(compile_workers=-2)
+
+
+def test_kernel_launches_step_as_the_sims_own_solver_loop(converged_model, sim):
+    """``WarpSim.kernel_launches`` (what a torch CUDA graph records, and what the graphed
+    collector's last warm-up batch runs) steps with the solver's plain loop: 50 iterations whose
+    kernels skip converged worlds must land where the conditional loop, which stops at
+    convergence, lands. The flags are back afterwards, also after an error."""
+    m = converged_model
+    ctrl = torch.tensor(_controls(m, 3), dtype=torch.float32).expand(3, -1)
+    qpos = sim.init_qpos.expand(3, -1).clone()
+    qpos[:, 2] += torch.tensor([0.0, 0.03, 0.06])  # the worlds fall onto their feet differently
+    every = torch.ones(3, dtype=torch.bool)
+    conditional = sim.m.opt.graph_conditional
+
+    def steps(kernels):
+        sim.reset(every, qpos, torch.zeros_like(sim.qvel), ctrl)
+        with WarpSim.kernel_launches([sim]) if kernels else contextlib.nullcontext():
+            assert sim._external is kernels and sim.m.opt.graph_conditional == (conditional and not kernels)
+            for _ in range(6):
+                sim.step()
+        return sim.qpos.clone(), sim.qvel.clone()
+
+    (q0, v0), (q1, v1) = steps(False), steps(True)
+    assert float((q0 - qpos).abs().max()) > 1e-3  # the worlds moved
+    np.testing.assert_allclose(q1.numpy(), q0.numpy(), atol=1e-5)
+    np.testing.assert_allclose(v1.numpy(), v0.numpy(), atol=1e-3)
+    with pytest.raises(RuntimeError, match="inside"):
+        with WarpSim.kernel_launches([sim, sim]):
+            raise RuntimeError("inside")
+    assert sim._external is False and sim.m.opt.graph_conditional == conditional

@@ -254,49 +254,63 @@ class WarpSim:
 
     @staticmethod
     @contextlib.contextmanager
-    def external_capture(sims):
-        """While torch captures a CUDA graph on its current stream: every sim of ``sims`` runs its
-        kernels (not its own graphs) into that stream, and Warp knows of the capture
-        (``wp.capture_begin(external=True)``), once per device.
+    def kernel_launches(sims):
+        """Inside: every sim of ``sims`` runs its kernels (not its own Warp graphs) on torch's
+        current stream, with the solver's loop as plain launches (``m.opt.graph_conditional``
+        off): the work that :meth:`external_capture` records, run eagerly.
 
-        The solver's loop runs as plain launches (``m.opt.graph_conditional`` off) for the
-        capture. Its usual form, ``wp.capture_while``, pauses and resumes the stream's capture
-        (``cudaStreamEndCapture``, then ``cudaStreamBeginCaptureToGraph``), which gives the
-        capture a new id; torch's allocator puts a tensor into the graph's private pool only
-        while the stream's capture id is the one of ``torch.cuda.graph``'s begin, so after the
-        first solve every allocation of the captured step would come from the ordinary pool,
-        memory that later code may reuse under the graph. The plain loop runs ``opt.iterations``
-        iterations whose kernels skip converged worlds: the menagerie Go2 has one iteration, so
-        the captured solve does what the sim's own graph does."""
-        begun, conditional = [], {}
+        The plain loop runs ``opt.iterations`` iterations whose kernels skip converged worlds: the
+        menagerie Go2 has one iteration, so it does what the sim's own graph does."""
+        conditional = {}
         try:
             for sim in sims:
                 sim._external = True
                 if id(sim.m.opt) not in conditional:
                     conditional[id(sim.m.opt)] = (sim.m.opt, sim.m.opt.graph_conditional)
                     sim.m.opt.graph_conditional = False
-                ts = torch.cuda.current_stream(sim.device)
-                sim._torch_stream, sim._wp_stream = ts, _warp_stream(ts)
-                if all(other.wp_device != sim.wp_device for other in begun):
-                    wp.capture_begin(stream=sim._wp_stream, external=True)
-                    begun.append(sim)
+                if sim.wp_device.is_cuda:
+                    ts = torch.cuda.current_stream(sim.device)
+                    sim._torch_stream, sim._wp_stream = ts, _warp_stream(ts)
             yield
-        except BaseException:
-            for sim in begun:  # Warp's record of the capture ends; the error that ended it propagates
-                try:
-                    wp.capture_end(stream=sim._wp_stream)
-                except Exception:  # noqa: BLE001 - the capture is broken already
-                    pass
-            raise
-        else:
-            for sim in begun:
-                # kept: Warp's record of the capture holds the modules the graph launches
-                sim._external_capture = wp.capture_end(stream=sim._wp_stream)
         finally:
             for sim in sims:
                 sim._external = False
             for opt, value in conditional.values():
                 opt.graph_conditional = value
+
+    @staticmethod
+    @contextlib.contextmanager
+    def external_capture(sims):
+        """While torch captures a CUDA graph on its current stream: every sim of ``sims`` runs its
+        kernels into that stream (:meth:`kernel_launches`; a graph cannot be launched into a
+        capturing stream), and Warp knows of the capture (``wp.capture_begin(external=True)``),
+        once per device.
+
+        The solver's loop must be plain launches here. Its usual form, ``wp.capture_while``,
+        pauses and resumes the stream's capture (``cudaStreamEndCapture``, then
+        ``cudaStreamBeginCaptureToGraph``), which gives the capture a new id; torch's allocator
+        puts a tensor into the graph's private pool only while the stream's capture id is the one
+        of ``torch.cuda.graph``'s begin, so after the first solve every allocation of the captured
+        step would come from the ordinary pool, memory that later code may reuse under the graph."""
+        begun = []
+        with WarpSim.kernel_launches(sims):
+            try:
+                for sim in sims:
+                    if all(other.wp_device != sim.wp_device for other in begun):
+                        wp.capture_begin(stream=sim._wp_stream, external=True)
+                        begun.append(sim)
+                yield
+            except BaseException:
+                for sim in begun:  # Warp's record of the capture ends; the error that ended it propagates
+                    try:
+                        wp.capture_end(stream=sim._wp_stream)
+                    except Exception:  # noqa: BLE001 - the capture is broken already
+                        pass
+                raise
+            else:
+                for sim in begun:
+                    # kept: Warp's record of the capture holds the modules the graph launches
+                    sim._external_capture = wp.capture_end(stream=sim._wp_stream)
 
     # -- public API --------------------------------------------------------------------------
     @property

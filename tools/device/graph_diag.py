@@ -4,13 +4,15 @@ five batches each of
 * ``eager``, ``eager again``: eager collection on torch's current stream (the GPU's own spread);
 * ``side``: eager, batches 2-5 on a side stream (as the last warm-up batch runs);
 * ``side+debug``: the same under ``siglona.graphed.sync_debug``;
+* ``side-kernels`` (``streams``): the side stream with the physics as kernel launches
+  (``WarpSim.kernel_launches``, what the capture records) instead of the sims' own Warp graphs;
 * ``graph``: ``GraphedCollector(graph=True)`` (batch 2 the warm-up on the side stream, 3-5 replays).
 
 For each run against ``eager``, per batch: the largest difference of every key, the worst key's
 difference at each step of the batch and how many worlds differ by more than 1e-4. A difference
 that starts at round-off and grows is chaos; one that jumps is a missing ordering or a stale input.
-python tools/device/graph_diag.py [num_envs] [streams]   (streams: eager, side, side+sync, 3 batches,
-and every Warp launch that is not queued on torch's current stream)
+python tools/device/graph_diag.py [num_envs] [streams]   (streams: eager, side, side-kernels, graph, 4
+batches, and each run's count of WarpSim entry points by how they ran and on which stream)
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from siglona.config import to_container  # noqa: E402
+from siglona.envs.sim import WarpSim  # noqa: E402
 from siglona.graphed import GraphedCollector, sync_debug  # noqa: E402
 from siglona.modules import build_policy  # noqa: E402
 from siglona.pipeline import make_siglona_env  # noqa: E402
@@ -50,33 +53,27 @@ def build(num_envs: int):
     return env, parts.actor
 
 
-LAUNCHES: dict = {}
+STREAMS: dict = {}
 
 
-def watch_warp_streams():
-    """Every Warp launch from here on is checked: the stream Warp queues it on against torch's
-    current stream (a launch elsewhere is not ordered with torch's work on a side stream)."""
-    import traceback
-
+def watch_sim_streams():
+    """Every ``WarpSim._run`` from here on is counted by entry point, by how it runs (the sim's own
+    Warp graph or kernel launches) and by whether Warp's current stream inside is torch's."""
     import warp as wp
 
-    def wrap(fn):
-        def launch(*args, **kwargs):
-            if DEV == "cuda":
-                ts = torch.cuda.current_stream().cuda_stream
-                st = kwargs.get("stream")
-                ws = (st if st is not None else wp.get_stream("cuda:0")).cuda_stream
-                if ws != ts:
-                    k = getattr(args[0], "key", None) or getattr(args[0], "__name__", str(type(args[0])))
-                    where = [f"{f.filename.split('/')[-1]}:{f.lineno}" for f in traceback.extract_stack()[-6:-1]]
-                    LAUNCHES.setdefault((fn.__name__, str(k)), [0, where])[0] += 1
-            return fn(*args, **kwargs)
-        launch.__name__ = fn.__name__
-        return launch
+    from siglona.envs.sim import WarpSim
 
-    for name in ("launch", "launch_tiled", "capture_launch"):
-        if hasattr(wp, name):
-            setattr(wp, name, wrap(getattr(wp, name)))
+    run_ = WarpSim._run
+
+    def _run(self, name):
+        with self._stream():
+            same = wp.get_stream(self.wp_device).cuda_stream == torch.cuda.current_stream(self.device).cuda_stream
+        how = "graph" if self._graphs.get(name) is not None and not self._external else "kernels"
+        key = (name, how, "on torch's stream" if same else "OFF torch's stream")
+        STREAMS[key] = STREAMS.get(key, 0) + 1
+        return run_(self, name)
+
+    WarpSim._run = _run
 
 
 def run(name: str, num_envs: int, n: int = 5):
@@ -84,22 +81,15 @@ def run(name: str, num_envs: int, n: int = 5):
     torch.manual_seed(1)
     col = GraphedCollector(env, actor, 8, graph=name == "graph")
     side = torch.cuda.Stream() if DEV == "cuda" else None
-    if name == "side+sync":  # every env step alone on the GPU: a race between streams cannot show
-        step = env.step_and_maybe_reset
-
-        def synced(td):
-            torch.cuda.synchronize()
-            out = step(td)
-            torch.cuda.synchronize()
-            return out
-        env.step_and_maybe_reset = synced
+    def kernels():  # a new context each batch: one made by contextlib.contextmanager runs once
+        return WarpSim.kernel_launches(col.sims()) if name == "side-kernels" else contextlib.nullcontext()
     out = []
     for i in range(n):
-        if name in ("side", "side+debug", "side+sync") and i >= 1:
+        if name in ("side", "side+debug", "side-kernels") and i >= 1:
             cur = torch.cuda.current_stream()
             side.wait_stream(cur)
             ctx = sync_debug("cuda") if name == "side+debug" else contextlib.nullcontext([])
-            with ctx as syncs, torch.cuda.stream(side):
+            with ctx as syncs, torch.cuda.stream(side), kernels():
                 b = col.next_batch().clone()
             cur.wait_stream(side)
             if syncs:
@@ -140,15 +130,15 @@ def main():
     runs = {}
     names = ("eager", "eager again", "side", "side+debug", "graph") if DEV == "cuda" else ("eager", "eager again")
     n = 5
-    if len(sys.argv) > 2 and sys.argv[2] == "streams":  # which Warp launches leave torch's stream
-        names, n = ("eager", "side", "side+sync"), 3
-        watch_warp_streams()
+    if len(sys.argv) > 2 and sys.argv[2] == "streams":  # the side stream with and without the sims' graphs
+        names, n = ("eager", "side", "side-kernels", "graph"), 4
+        watch_sim_streams()
     for name in names:
         print(f"-- {name}", flush=True)
-        LAUNCHES.clear()
+        STREAMS.clear()
         runs[name] = run(name, num_envs, n)
-        for (fn, k), (count, where) in sorted(LAUNCHES.items(), key=lambda kv: -kv[1][0])[:12]:
-            print(f"  off torch's stream: {fn} {k} x{count} at {' <- '.join(reversed(where))}")
+        for key, count in sorted(STREAMS.items()):
+            print(f"  WarpSim._run {' '.join(key)}: x{count}")
     for name in names[1:]:
         compare(runs["eager"], runs[name], name)
         sys.stdout.flush()
