@@ -34,7 +34,7 @@ from siglona.modules import build_policy  # noqa: E402
 from siglona.pipeline import make_siglona_env  # noqa: E402
 
 
-DEV = "cuda" if torch.cuda.is_available() else "cpu"  # cpu: a smoke run of eager runs only
+DEV = "cuda" if torch.cuda.is_available() else "cpu"  # cpu: a smoke run of the two eager runs only
 
 
 def build(num_envs: int):
@@ -130,7 +130,7 @@ def main():
     runs = {}
     names = ("eager", "eager again", "side", "side+debug", "graph") if DEV == "cuda" else ("eager", "eager again")
     n = 5
-    if len(sys.argv) > 2 and sys.argv[2] == "streams":  # the side stream with and without the sims' graphs
+    if len(sys.argv) > 2 and sys.argv[2] == "streams" and DEV == "cuda":  # side stream with and without the sims' graphs
         names, n = ("eager", "side", "side-kernels", "graph"), 4
         watch_sim_streams()
     for name in names:
