@@ -386,7 +386,9 @@ def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA on
     for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
         env, actor = build()
         torch.manual_seed(1)
-        col = GraphedCollector(env, actor, 8, graph=graph)
+        # 4 steps a batch: on an H200 two eager runs stayed within 2.1e-4 for 24 steps, then a few
+        # worlds parted by up to 0.78 (contacts amplify the GPU's nondeterminism); 20 steps stay short of that
+        col = GraphedCollector(env, actor, 4, graph=graph)
         batches[name] = [col.next_batch().clone() for _ in range(5)]
         if graph:
             assert col.captured, "the capture fell back to eager"

@@ -10,13 +10,13 @@ timeout ${TEST_S:-200} python -m pytest -x -q -s -p no:cacheprovider tests/test_
   | filt | tail -60 > $OUT/graph_test.txt
 echo "== graph test exit $? at $(el)s" >> $L
 tail -3 $OUT/graph_test.txt >> $L
-if [ "${DIAG_S:-100}" -gt 0 ]; then
-  timeout ${DIAG_S:-100} python tools/device/graph_diag.py 64 streams 2>&1 | filt | grep -v "^Warp\|^   " > $OUT/diag.txt
+if [ "${DIAG_S:-150}" -gt 0 ]; then
+  timeout ${DIAG_S:-150} python tools/device/graph_diag.py 64 streams 2>&1 | filt | grep -v "^Warp\|^   " > $OUT/diag.txt
   echo "== diag exit $? at $(el)s" >> $L
 fi
 NWORLD=${NWORLD:-8192} ROWS=${ROWS:-"physics siglona_collect_compile siglona_ppo_compile"} ITERS=${ITERS:-5} \
   SETS=${SETS:-"defaults|$SPEED_OPTS env.sync_free_reset=true algo.cudagraph_rollout=true|policy.tcn.impl=last"} \
-  LIMIT=${LIMIT:-420} bash "$(dirname "$0")/speed_options.sh"
+  LIMIT=${LIMIT:-470} bash "$(dirname "$0")/speed_options.sh"
 # each set's bench output (a failed capture's warning names its first error) comes back too
 mkdir -p $OUT/options && for f in /tmp/options/*.txt; do tail -c 20000 "$f" > $OUT/options/$(basename "$f"); done
 grep -h "cudagraph_rollout\|Warning" /tmp/options/*.txt | sort | uniq -c | head -20 >> $L

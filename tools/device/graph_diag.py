@@ -6,13 +6,15 @@ five batches each of
 * ``side+debug``: the same under ``siglona.graphed.sync_debug``;
 * ``side-kernels`` (``streams``): the side stream with the physics as kernel launches
   (``WarpSim.kernel_launches``, what the capture records) instead of the sims' own Warp graphs;
-* ``graph``: ``GraphedCollector(graph=True)`` (batch 2 the warm-up on the side stream, 3-5 replays).
+* ``graph``: ``GraphedCollector(graph=True)`` (batch 2 the warm-up on the side stream, 3-5 replays);
+* ``graph-current`` (``streams``): the same with the last warm-up batch on torch's current stream.
 
 For each run against ``eager``, per batch: the largest difference of every key, the worst key's
 difference at each step of the batch and how many worlds differ by more than 1e-4. A difference
 that starts at round-off and grows is chaos; one that jumps is a missing ordering or a stale input.
-python tools/device/graph_diag.py [num_envs] [streams]   (streams: eager, side, side-kernels, graph, 4
-batches, and each run's count of WarpSim entry points by how they ran and on which stream)
+python tools/device/graph_diag.py [num_envs] [streams]   (streams: eager, side, side-kernels, graph,
+graph-current, 4 batches, and each run's count of WarpSim entry points by how they ran and on which
+stream)
 """
 
 from __future__ import annotations
@@ -67,9 +69,12 @@ def watch_sim_streams():
 
     def _run(self, name):
         with self._stream():
-            same = wp.get_stream(self.wp_device).cuda_stream == torch.cuda.current_stream(self.device).cuda_stream
+            ws, ts = wp.get_stream(self.wp_device).cuda_stream, torch.cuda.current_stream(self.device).cuda_stream
+        ws, ts = (int(getattr(h, "value", h) or 0) for h in (ws, ts))  # a ctypes handle as an int
         how = "graph" if self._graphs.get(name) is not None and not self._external else "kernels"
-        key = (name, how, "on torch's stream" if same else "OFF torch's stream")
+        # the handles themselves too (Warp's as an int): a comparison of mismatched types would say "off"
+        key = (name, how, "on torch's stream" if ws == ts else "OFF torch's stream",
+               f"(warp {ws:#x}, torch {ts:#x})")
         STREAMS[key] = STREAMS.get(key, 0) + 1
         return run_(self, name)
 
@@ -79,7 +84,14 @@ def watch_sim_streams():
 def run(name: str, num_envs: int, n: int = 5):
     env, actor = build(num_envs)
     torch.manual_seed(1)
-    col = GraphedCollector(env, actor, 8, graph=name == "graph")
+    col = GraphedCollector(env, actor, 8, graph=name.startswith("graph"))
+    if name == "graph-current":  # the last warm-up on torch's current stream, not the capture's
+
+        def last_warm_up():
+            with sync_debug(col.device) as syncs:
+                batch = col.rollout_eager()
+            return batch, list(dict.fromkeys(syncs))
+        col._last_warm_up = last_warm_up
     side = torch.cuda.Stream() if DEV == "cuda" else None
     def kernels():  # a new context each batch: one made by contextlib.contextmanager runs once
         return WarpSim.kernel_launches(col.sims()) if name == "side-kernels" else contextlib.nullcontext()
@@ -99,8 +111,8 @@ def run(name: str, num_envs: int, n: int = 5):
         out.append(b)
     if DEV == "cuda":
         torch.cuda.synchronize()
-    if name == "graph":
-        print(f"  graph captured: {col.captured}")
+    if name.startswith("graph"):
+        print(f"  {name} captured: {col.captured}")
     del col, env, actor
     return out
 
@@ -131,7 +143,7 @@ def main():
     names = ("eager", "eager again", "side", "side+debug", "graph") if DEV == "cuda" else ("eager", "eager again")
     n = 5
     if len(sys.argv) > 2 and sys.argv[2] == "streams" and DEV == "cuda":  # side stream with and without the sims' graphs
-        names, n = ("eager", "side", "side-kernels", "graph"), 4
+        names, n = ("eager", "side", "side-kernels", "graph", "graph-current"), 4
         watch_sim_streams()
     for name in names:
         print(f"-- {name}", flush=True)
