@@ -248,7 +248,8 @@ class WarpSim:
             # inside a capture of torch's (``siglona.graphed``) the kernels themselves are
             # recorded: a graph cannot be launched into a capturing stream
             if graph is not None and not self._external:
-                wp.capture_launch(graph)
+                # on torch's current stream by name, not through Warp's notion of the current one
+                wp.capture_launch(graph, stream=self._wp_stream)
             else:
                 self._fns[name]()
 

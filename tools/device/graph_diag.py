@@ -70,11 +70,12 @@ def watch_sim_streams():
     def _run(self, name):
         with self._stream():
             ws, ts = wp.get_stream(self.wp_device).cuda_stream, torch.cuda.current_stream(self.device).cuda_stream
-        ws, ts = (int(getattr(h, "value", h) or 0) for h in (ws, ts))  # a ctypes handle as an int
+            bs = self._wp_stream.cuda_stream  # the stream a graph of the sim is launched on
+        ws, ts, bs = (int(getattr(h, "value", h) or 0) for h in (ws, ts, bs))  # a ctypes handle as an int
         how = "graph" if self._graphs.get(name) is not None and not self._external else "kernels"
         # the handles themselves too (Warp's as an int): a comparison of mismatched types would say "off"
         key = (name, how, "on torch's stream" if ws == ts else "OFF torch's stream",
-               f"(warp {ws:#x}, torch {ts:#x})")
+               f"(warp current {ws:#x}, sim's {bs:#x}, torch {ts:#x})")
         STREAMS[key] = STREAMS.get(key, 0) + 1
         return run_(self, name)
 
