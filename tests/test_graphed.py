@@ -14,6 +14,7 @@ from siglona.graphed import (GraphedCollector, Identity, _StateHandOver, generat
                              tensor_state)
 
 from _dummy_env import requires_cuda
+from _graph_env import graph_test_env
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -363,28 +364,9 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
 def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA only
     """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
     1-2 are the warm-up), every key to float32 round-off, with resets at every step."""
-    from siglona.config import to_container
-    from siglona.modules import build_policy
-    from siglona.pipeline import make_siglona_env
-
-    def build():
-        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-            cfg = compose("config", overrides=[
-                "device=cuda", "env.num_envs=64", "logger.backends=[csv]", "+experiment=siglona",
-                "task.episode_s=0.3", "task.stagger_start=true", "env.sync_free_reset=true",
-                "task.compile=false", "perception.sigma.compile=false"])  # eager ops: no minutes of compiling
-        env = make_siglona_env(cfg, "cuda")
-        torch.manual_seed(0)
-        parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
-        for t in parts.primers:
-            env.append_transform(t)
-        parts.actor.to("cuda")
-        env.set_seed(5)
-        return env, parts.actor
-
     batches = {}
     for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
-        env, actor = build()
+        env, actor = graph_test_env("cuda")
         torch.manual_seed(1)
         # 4 steps a batch: on an H200 two eager runs stayed within 2.1e-4 for 24 steps, then a few
         # worlds parted by up to 0.78 (contacts amplify the GPU's nondeterminism); 20 steps stay short of that

@@ -1,4 +1,5 @@
-"""Where a graphed collector's batches part from the eager ones (CUDA): the test's env and seeds,
+"""Where a graphed collector's batches part from the eager ones (CUDA): the test's env and seeds
+(``tests/_graph_env.py``),
 five batches each of
 
 * ``eager``, ``eager again``: eager collection on torch's current stream (the GPU's own spread);
@@ -24,35 +25,16 @@ import sys
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from siglona.config import to_container  # noqa: E402
+from _graph_env import graph_test_env  # noqa: E402
 from siglona.envs.sim import WarpSim  # noqa: E402
 from siglona.graphed import GraphedCollector, sync_debug  # noqa: E402
-from siglona.modules import build_policy  # noqa: E402
-from siglona.pipeline import make_siglona_env  # noqa: E402
 
 
 DEV = "cuda" if torch.cuda.is_available() else "cpu"  # cpu: a smoke run of the two eager runs only
-
-
-def build(num_envs: int):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=[
-            f"device={DEV}", f"env.num_envs={num_envs}", "logger.backends=[csv]", "+experiment=siglona",
-            "task.episode_s=0.3", "task.stagger_start=true", "env.sync_free_reset=true",
-            "task.compile=false", "perception.sigma.compile=false"])
-    env = make_siglona_env(cfg, DEV)
-    torch.manual_seed(0)
-    parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
-    for t in parts.primers:
-        env.append_transform(t)
-    parts.actor.to(DEV)
-    env.set_seed(5)
-    return env, parts.actor
 
 
 STREAMS: dict = {}
@@ -83,7 +65,7 @@ def watch_sim_streams():
 
 
 def run(name: str, num_envs: int, n: int = 5):
-    env, actor = build(num_envs)
+    env, actor = graph_test_env(DEV, num_envs)
     torch.manual_seed(1)
     col = GraphedCollector(env, actor, 8, graph=name.startswith("graph"))
     if name == "graph-current":  # the last warm-up on torch's current stream, not the capture's

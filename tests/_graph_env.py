@@ -1,0 +1,33 @@
+"""The SigLoMa env and policy of the CUDA graph's replay-equals-eager test, shared with
+``tools/device/graph_diag.py`` so that the diagnosis runs exactly what the test runs: short
+staggered episodes (resets at every step), sync-free partial resets, no torch.compile (eager ops:
+no minutes of compiling), fixed seeds."""
+
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def graph_test_env(device: str = "cuda", num_envs: int = 64):
+    """``(env, actor)``: the transformed SigLoMa env with the policy's primers appended, and the
+    actor on ``device``; the same seeds give the same rollouts."""
+    from siglona.config import to_container
+    from siglona.modules import build_policy
+    from siglona.pipeline import make_siglona_env
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=[
+            f"device={device}", f"env.num_envs={num_envs}", "logger.backends=[csv]", "+experiment=siglona",
+            "task.episode_s=0.3", "task.stagger_start=true", "env.sync_free_reset=true",
+            "task.compile=false", "perception.sigma.compile=false"])
+    env = make_siglona_env(cfg, device)
+    torch.manual_seed(0)
+    parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
+    for t in parts.primers:
+        env.append_transform(t)
+    parts.actor.to(device)
+    env.set_seed(5)
+    return env, parts.actor
