@@ -388,5 +388,7 @@ def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA on
             err = float((x - z).abs().max()) if x.numel() else 0.0
             worst.append((err, spread, i, key))
             assert err <= 2.0 * spread + 1e-4 * (1.0 + float(x.abs().max())), (i, key, err, spread)
-    print("largest differences to the eager run (graph, eager again, batch, key):", sorted(worst, reverse=True)[:5])
+    # sorted on the numbers: keys are strings or tuples, which do not compare with each other
+    print("largest differences to the eager run (graph, eager again, batch, key):",
+          sorted(worst, key=lambda w: w[:3], reverse=True)[:5])
     assert batches["graph"][4]["next", "done"].any()

@@ -199,3 +199,31 @@ def test_kernel_launches_step_as_the_sims_own_solver_loop(converged_model, sim):
         with WarpSim.kernel_launches([sim, sim]):
             raise RuntimeError("inside")
     assert sim._external is False and sim.m.opt.graph_conditional == conditional
+
+
+
+def test_cuda_work_is_bound_to_torchs_current_stream_from_the_first_call(monkeypatch):
+    """``WarpSim._stream`` makes Warp's current stream the wrapper of torch's current stream. A
+    torch stream compares unequal to nothing with None (``stream != None`` is False), so a check
+    ``current != self._torch_stream`` alone never bound the first stream and every launch went
+    to Warp's own stream, unordered with a torch side stream. This runs the method on a CPU
+    machine with torch's generic stream type standing in for a CUDA stream (the same C
+    comparison) and records which stream Warp is asked to make current."""
+    import types
+
+    import siglona.envs.sim as S
+
+    first, other = torch.Stream(device="cpu"), torch.Stream(stream_id=3, device_index=-1, device_type=0)
+    assert not (first != None)  # noqa: E711 - the comparison the bug came from
+    current = [first]
+    monkeypatch.setattr(torch.cuda, "current_stream", lambda device=None: current[0])
+    monkeypatch.setattr(S, "_warp_stream", lambda ts: ("wrapper", ts.stream_id))
+    monkeypatch.setattr(S.wp, "ScopedStream", lambda stream, sync_enter=True: stream)
+    fake = types.SimpleNamespace(wp_device=types.SimpleNamespace(is_cuda=True), device="cuda:0",
+                                 _torch_stream=None, _wp_stream=None)
+    assert S.WarpSim._stream(fake) == ("wrapper", 0)  # the first call binds torch's stream
+    assert S.WarpSim._stream(fake) == ("wrapper", 0)
+    current[0] = other  # torch's current stream changes (a side stream): Warp follows
+    assert S.WarpSim._stream(fake) == ("wrapper", 3)
+    current[0] = first
+    assert S.WarpSim._stream(fake) == ("wrapper", 0)

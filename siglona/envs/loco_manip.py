@@ -18,6 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from ..config import TORCH_COMPILE_MODES, CompiledOrEager
+from ..transforms._geometry import rotate_vectors, small_matmul
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv
@@ -377,17 +378,18 @@ class LocoManipEnv(BatchedEnv):
     # -- observations --------------------------------------------------------------------------
     def camera_pose(self) -> torch.Tensor:
         T_wb = make_transform(quat_to_mat(self.base.base_quat), self.base.base_pos)
-        return T_wb @ self.T_base_cam
+        return small_matmul(T_wb, self.T_base_cam)
 
     def _clouds(self, T_wc: torch.Tensor):
         R_wc, t_wc = T_wc[:, :3, :3], T_wc[:, :3, 3]
         R_cw = R_wc.transpose(-1, -2)
-        M = R_cw @ self.obj_rot                                   # object -> camera rotation
-        t = (R_cw @ (self.obj_pos - t_wc).unsqueeze(-1)).squeeze(-1)
+        M = small_matmul(R_cw, self.obj_rot)                      # object -> camera rotation
+        t = (R_cw * (self.obj_pos - t_wc).unsqueeze(-2)).sum(-1)
         pts = self.bank.points[self.obj_idx]
         nrm = self.bank.normals[self.obj_idx]
-        points_c = torch.einsum("nij,npj->npi", M, pts) + t.unsqueeze(1)
-        normals_c = torch.einsum("nij,npj->npi", M, nrm)
+        # elementwise (rotate_vectors), not a batched GEMM with an inner size of 3
+        points_c = rotate_vectors(M, pts) + t.unsqueeze(1)
+        normals_c = rotate_vectors(M, nrm)
         return points_c, normals_c
 
     def _visible_count(self, points_c, normals_c) -> torch.Tensor:

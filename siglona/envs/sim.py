@@ -137,7 +137,10 @@ class WarpSim:
         """Warp work is queued on torch's current stream, so it orders with torch's work."""
         if self.wp_device.is_cuda:
             ts = torch.cuda.current_stream(self.device)
-            if ts != self._torch_stream:
+            # not ``ts != self._torch_stream`` alone: a torch stream compares unequal to nothing
+            # with None (``ts != None`` is False), so the first call never bound torch's stream
+            # and every launch went to Warp's own stream, unordered with torch's side streams
+            if self._torch_stream is None or ts != self._torch_stream:
                 self._torch_stream, self._wp_stream = ts, _warp_stream(ts)
             return wp.ScopedStream(self._wp_stream, sync_enter=False)
         return wp.ScopedDevice(self.wp_device)

@@ -21,6 +21,7 @@ __all__ = [
     "as_intrinsics",
     "invert_pose",
     "relative_pose",
+    "small_matmul",
     "transform_points",
     "rotate_vectors",
     "project_points",
@@ -60,12 +61,20 @@ def as_intrinsics(value) -> PinholeIntrinsics:
     )
 
 
+def small_matmul(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """``A @ B`` for small trailing matrices (``[..., m, k] @ [..., k, n]``, batch dims broadcast)
+    as a broadcast product summed over ``k``: element-wise kernels that ``torch.compile`` fuses
+    with their neighbours, where ``@`` on a batch of 3x3 or 4x4 matrices is a cuBLAS batched
+    GEMM of mostly empty tiles, which inductor leaves as a separate call."""
+    return (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
+
+
 def invert_pose(T: torch.Tensor) -> torch.Tensor:
     """Inverse of rigid transforms ``[..., 4, 4]`` (uses R^T, exact for rotations)."""
     R = T[..., :3, :3]
     t = T[..., :3, 3:]
     Rt = R.transpose(-1, -2)
-    top = torch.cat([Rt, -Rt @ t], dim=-1)
+    top = torch.cat([Rt, -small_matmul(Rt, t)], dim=-1)
     bottom = torch.zeros_like(T[..., 3:, :])
     bottom[..., 3] = 1.0
     return torch.cat([top, bottom], dim=-2)
@@ -76,20 +85,26 @@ def relative_pose(T_world_cam: torch.Tensor, T_world_cam_prev: torch.Tensor) -> 
 
     Maps a point expressed in the previous camera frame into the current one.
     """
-    return invert_pose(T_world_cam) @ T_world_cam_prev
-
-
-def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Applies ``T [..., 4, 4]`` to ``points [..., M, 3]`` (``R p + t``)."""
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    return points @ R.transpose(-1, -2) + t.unsqueeze(-2)
+    return small_matmul(invert_pose(T_world_cam), T_world_cam_prev)
 
 
 def rotate_vectors(T_or_R: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
-    """Applies the rotation part of ``[..., 4, 4]`` or ``[..., 3, 3]`` to ``vectors [..., M, 3]``."""
-    R = T_or_R[..., :3, :3]
-    return vectors @ R.transpose(-1, -2)
+    """Applies the rotation part of ``[..., 4, 4]`` or ``[..., 3, 3]`` to ``vectors [..., M, 3]``.
+
+    Written as three broadcast multiply-adds, not ``vectors @ R.T``: a batched product with an
+    inner size of 3 runs as a cuBLAS batched GEMM whose tiles are mostly empty (at 8192 worlds
+    of 1000-point clouds it was the largest kernel of the collection step on an H200), while
+    the elementwise form is one memory-bound kernel that ``torch.compile`` fuses with its
+    neighbours.
+    """
+    R = T_or_R[..., :3, :3].unsqueeze(-3)  # [..., 1, 3, 3]
+    v = vectors
+    return v[..., 0:1] * R[..., :, 0] + v[..., 1:2] * R[..., :, 1] + v[..., 2:3] * R[..., :, 2]
+
+
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Applies ``T [..., 4, 4]`` (or ``[..., 3, 4]``) to ``points [..., M, 3]`` (``R p + t``)."""
+    return rotate_vectors(T, points) + T[..., :3, 3].unsqueeze(-2)
 
 
 def project_points(points: torch.Tensor, intrinsics: PinholeIntrinsics, near: float = 1e-3):
@@ -119,7 +134,7 @@ def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1)
     K = K.reshape(rotvec.shape[:-1] + (3, 3))
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
-    return eye + a * K + b * (K @ K)
+    return eye + a * K + b * small_matmul(K, K)
 
 
 _JACOBI_PAIRS = ((0, 1), (0, 2), (1, 2))
@@ -203,13 +218,13 @@ def _eig3_closed_form(A: torch.Tensor):
     u = _unit(u, eye[1].expand_as(v0))
     w = torch.linalg.cross(v0, u)
     # The 2x2 restriction [u w]^T C [u w], diagonalised by one rotation.
-    Cu = (C @ u.unsqueeze(-1)).squeeze(-1)
-    Cw = (C @ w.unsqueeze(-1)).squeeze(-1)
+    Cu = (C * u.unsqueeze(-2)).sum(-1)  # C u, element-wise (see small_matmul)
+    Cw = (C * w.unsqueeze(-2)).sum(-1)
     m00, m01, m11 = (u * Cu).sum(-1), (u * Cw).sum(-1), (w * Cw).sum(-1)
     theta = 0.5 * torch.atan2(2.0 * m01, m00 - m11)
     c, s = torch.cos(theta)[..., None], torch.sin(theta)[..., None]
     V = torch.stack([v0, c * u + s * w, c * w - s * u], dim=-1)  # columns
-    evals = (V * (A @ V)).sum(-2)  # Rayleigh quotients
+    evals = (V * small_matmul(A, V)).sum(-2)  # Rayleigh quotients
     return evals, V
 
 

@@ -84,7 +84,11 @@ def weighted_sigma_points(points: torch.Tensor, weights: torch.Tensor, count: to
     wn = weights / total.clamp_min(torch.finfo(p.dtype).tiny)
     mu = (wn.unsqueeze(-1) * p).sum(-2)  # [*B, 3]
     d = p - mu.unsqueeze(-2)
-    cov = (wn.unsqueeze(-1) * d).transpose(-1, -2) @ d  # [*B, 3, 3]
+    # sum_i w_i d_i d_i^T as a broadcast product and a sum, not (w d)^T @ d: that batched GEMM
+    # (3x3 out, an inner size of N) is a cuBLAS call torch.compile cannot fuse, and it was
+    # among the largest kernels of the collection step at 8192 worlds on an H200
+    wd = wn.unsqueeze(-1) * d
+    cov = (wd.unsqueeze(-1) * d.unsqueeze(-2)).sum(-3)  # [*B, 3, 3]
     evals, evecs = symmetric_eig3(cov)
     # A cloud without a 2-D spread (all points on a line, or one point repeated) has no usable
     # shape: not valid. Planar clouds (one face seen head-on) stay valid.
