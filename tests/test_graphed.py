@@ -363,7 +363,8 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
 @requires_cuda
 def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA only
     """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
-    1-2 are the warm-up), every key to float32 round-off, with resets at every step."""
+    1-2 are the warm-up), every key within the GPU's own run-to-run spread, with resets at every
+    step."""
     batches = {}
     for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
         env, actor = graph_test_env("cuda")
@@ -375,7 +376,12 @@ def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA on
         if graph:
             assert col.captured, "the capture fell back to eager"
     # two eager runs show how far the GPU's own nondeterminism (contact order, atomics) moves a
-    # rollout; the replay must stay within that (or within float32 round-off if it is exact)
+    # rollout; the replay must stay within twice that, or within 5e-4 of the key's scale. One
+    # pair of eager runs underestimates the spread: on an H200 (thirty-seventh session) two
+    # correct runs, eager and eager kernels on a side stream, differed by up to 6e-4 in
+    # `proprio` within 24 steps, while this pair differed by 7.7e-5 where the replay was 6.9e-4
+    # off. The stale reads this test found (0.041 in critic_obs, 0.096 in sigma_points, 0.010 in
+    # T_world_cam, from the first step) are above it at the scales of those keys.
     worst = []
     for i in range(5):
         a, b, c = (batches[k][i] for k in ("eager", "eager again", "graph"))
@@ -387,7 +393,7 @@ def test_graph_replays_equal_the_eager_rollouts():  # pragma: no cover - CUDA on
             spread = float((x - y).abs().max()) if x.numel() else 0.0
             err = float((x - z).abs().max()) if x.numel() else 0.0
             worst.append((err, spread, i, key))
-            assert err <= 2.0 * spread + 1e-4 * (1.0 + float(x.abs().max())), (i, key, err, spread)
+            assert err <= 2.0 * spread + 5e-4 * (1.0 + float(x.abs().max())), (i, key, err, spread)
     # sorted on the numbers: keys are strings or tuples, which do not compare with each other
     print("largest differences to the eager run (graph, eager again, batch, key):",
           sorted(worst, key=lambda w: w[:3], reverse=True)[:5])
