@@ -8,7 +8,7 @@ tcn:
   kernel_size: 5
   dropout: 0.1
   convs_per_block: 2
-  impl: auto          # auto (gemm on CUDA; on CPU last for the policy's last-step output, conv for sequences) | conv | gemm | last (gemm at only the steps the last output reads): same network, see siglona/modules/tcn.py
+  impl: auto          # auto (last for the policy's last-step output; sequences: gemm on CUDA, conv on CPU) | conv | gemm | last (gemm at only the steps the last output reads): same network, see siglona/modules/tcn.py
 mlp_encoder_hidden: [128, 32]
 short_encoder_hidden: []
 gru:

@@ -11,16 +11,19 @@ Three computations of the same network (same parameters, same results up to floa
 and runs each causal convolution as one matrix product over its stacked taps (taps that only ever
 read the left padding of a short window are skipped). ``"auto"`` (the default) picks ``gemm`` for
 CUDA inputs, where cuDNN's 1-D convolutions of these small sizes cost layout conversions, and
-``conv`` elsewhere (oneDNN's convolution is the faster one on CPU). ``impl="last"`` is ``gemm``
+``conv`` elsewhere (oneDNN's convolution is the faster one on CPU), for :meth:`forward_sequence`;
+:meth:`forward` takes ``last`` (below). ``impl="last"`` is ``gemm``
 whose :meth:`forward` computes only the time steps the last output depends on: with the SigLoMa
 setting (10 steps, dilations 1, 2, 4, kernel 5) 27 of the 60 step-convolutions, 45 % of them
 (``forward_sequence`` computes every step). Each tap reads a strided slice of its input's steps
 (the steps of a block of dilation ``d`` are evenly spaced), so the gradient is a strided copy, not
-an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on the CPU, where it measured
-1.7-2.4x (forward) and 1.9-2.4x (forward + backward) faster than ``gemm`` and 1.6-2.1x /
+an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on every device. On the CPU it
+measured 1.7-2.4x (forward) and 1.9-2.4x (forward + backward) faster than ``gemm`` and 1.6-2.1x /
 1.9-2.4x faster than ``conv``, all at the default ``matmul_precision=high`` (four runs of
-``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``, 2 cores); on CUDA it is
-opt-in until a GPU times it.
+``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``, 2 cores). On an H200, in the
+SigLoMa bench at 8192 worlds with the graphed rollout and the opt-in compile options, it gave
+1.49x the collection and 1.19x the PPO iteration of ``gemm`` (8.53e5 against 5.71e5 and 3.74e5
+against 3.13e5 env-steps/s, one call, thirty-seventh session).
 ``benchmarks/tcn_impl.py`` times all three.
 
 Input ``[*B, T, F]`` (time second to last, any number of leading batch dims). :meth:`forward`
@@ -297,7 +300,7 @@ class TCN(nn.Module):
     def _last_ok(self, x: torch.Tensor) -> bool:
         """Whether :meth:`forward` takes the ``last`` computation (not under a trace: the export's
         graph then holds every step, as ``gemm``)."""
-        return (self.impl == "last" or (self.impl == "auto" and not x.is_cuda)) and not torch.jit.is_tracing()
+        return self.impl in ("last", "auto") and not torch.jit.is_tracing()
 
     def _run_last(self, x: torch.Tensor) -> torch.Tensor:
         """``[N, T, F]`` -> ``[N, C_last]``: the last step's feature, computing only the steps it
