@@ -93,7 +93,7 @@ def rotate_vectors(T_or_R: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
 
     Written as three broadcast multiply-adds, not ``vectors @ R.T``: a batched product with an
     inner size of 3 runs as a cuBLAS batched GEMM whose tiles are mostly empty (at 8192 worlds
-    of 1000-point clouds it was the largest kernel of the collection step on an H200), while
+    of 1000-point clouds such GEMMs were the largest kernels of the collection step on an H200), while
     the elementwise form is one memory-bound kernel that ``torch.compile`` fuses with its
     neighbours.
     """
