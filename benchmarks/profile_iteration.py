@@ -43,7 +43,7 @@ def measure(fn, calls: int, device, top: int = 8):
     kernel_s = sum(e.self_device_time_total for e in gpu) / 1e6 / calls
     launches = sum(e.count for e in gpu) / calls
     by_time = sorted(gpu or events, key=lambda e: -(e.self_device_time_total if gpu else e.self_cpu_time_total))
-    tops = [(e.key[:60], (e.self_device_time_total if gpu else e.self_cpu_time_total) / 1e3 / calls, e.count / calls)
+    tops = [(e.key[:100], (e.self_device_time_total if gpu else e.self_cpu_time_total) / 1e3 / calls, e.count / calls)
             for e in by_time[:top]]
     return {"wall_ms": wall * 1e3, "kernel_ms": kernel_s * 1e3, "busy": kernel_s / wall if wall else 0.0,
             "launches": launches, "top": tops}
