@@ -201,7 +201,6 @@ def test_kernel_launches_step_as_the_sims_own_solver_loop(converged_model, sim):
     assert sim._external is False and sim.m.opt.graph_conditional == conditional
 
 
-
 def test_cuda_work_is_bound_to_torchs_current_stream_from_the_first_call(monkeypatch):
     """``WarpSim._stream`` makes Warp's current stream the wrapper of torch's current stream. A
     torch stream compares unequal to nothing with None (``stream != None`` is False), so a check
@@ -221,6 +220,7 @@ def test_cuda_work_is_bound_to_torchs_current_stream_from_the_first_call(monkeyp
     monkeypatch.setattr(S.wp, "ScopedStream", lambda stream, sync_enter=True: stream)
     fake = types.SimpleNamespace(wp_device=types.SimpleNamespace(is_cuda=True), device="cuda:0",
                                  _torch_stream=None, _wp_stream=None)
+    fake._bind_stream = types.MethodType(S.WarpSim._bind_stream, fake)
     assert S.WarpSim._stream(fake) == ("wrapper", 0)  # the first call binds torch's stream
     assert S.WarpSim._stream(fake) == ("wrapper", 0)
     current[0] = other  # torch's current stream changes (a side stream): Warp follows

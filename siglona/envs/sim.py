@@ -133,16 +133,20 @@ class WarpSim:
         self._warm_up()
 
     # -- streams and graphs ------------------------------------------------------------------
+    def _bind_stream(self):
+        """The Warp wrapper of torch's current stream (CUDA), made once per stream change."""
+        ts = torch.cuda.current_stream(self.device)
+        # not ``ts != self._torch_stream`` alone: a torch stream compares unequal to nothing
+        # with None (``ts != None`` is False), so the first call never bound torch's stream
+        # and every launch went to Warp's own stream, unordered with torch's side streams
+        if self._torch_stream is None or ts != self._torch_stream:
+            self._torch_stream, self._wp_stream = ts, _warp_stream(ts)
+        return self._wp_stream
+
     def _stream(self):
         """Warp work is queued on torch's current stream, so it orders with torch's work."""
         if self.wp_device.is_cuda:
-            ts = torch.cuda.current_stream(self.device)
-            # not ``ts != self._torch_stream`` alone: a torch stream compares unequal to nothing
-            # with None (``ts != None`` is False), so the first call never bound torch's stream
-            # and every launch went to Warp's own stream, unordered with torch's side streams
-            if self._torch_stream is None or ts != self._torch_stream:
-                self._torch_stream, self._wp_stream = ts, _warp_stream(ts)
-            return wp.ScopedStream(self._wp_stream, sync_enter=False)
+            return wp.ScopedStream(self._bind_stream(), sync_enter=False)
         return wp.ScopedDevice(self.wp_device)
 
     def _physics(self):
@@ -273,8 +277,7 @@ class WarpSim:
                     conditional[id(sim.m.opt)] = (sim.m.opt, sim.m.opt.graph_conditional)
                     sim.m.opt.graph_conditional = False
                 if sim.wp_device.is_cuda:
-                    ts = torch.cuda.current_stream(sim.device)
-                    sim._torch_stream, sim._wp_stream = ts, _warp_stream(ts)
+                    sim._bind_stream()  # external_capture begins Warp's capture on it
             yield
         finally:
             for sim in sims:

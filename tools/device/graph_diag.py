@@ -45,8 +45,6 @@ def watch_sim_streams():
     Warp graph or kernel launches) and by whether Warp's current stream inside is torch's."""
     import warp as wp
 
-    from siglona.envs.sim import WarpSim
-
     run_ = WarpSim._run
 
     def _run(self, name):
