@@ -111,6 +111,11 @@ def main(argv=None):
     def update():
         ppo._update(rollout["batch"].clone())
 
+    def warm_update():  # algo.cudagraph_update: the eager warm-up, then the capture and its first replay
+        for _ in range(ppo.update_graph.warmup + 1):
+            update()
+        return "captured" if ppo.update_graph.captured else "capture failed: eager"
+
     graphed = {}
 
     def collect_graphed():  # algo.cudagraph_rollout: one replay of the captured batch
@@ -121,6 +126,8 @@ def main(argv=None):
     regions = [("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
                ("collector step, resets", collector_step, 10),
                (f"rollout of {algo.steps_per_env} steps", collect, 2), ("PPO update (one batch)", update, 2)]
+    if algo.cudagraph_update:  # the label says whether the graph was captured (known after the rollout)
+        regions[-1] = (None, update, 2)
     if algo.cudagraph_rollout:
         from siglona.graphed import GraphedCollector
 
@@ -135,6 +142,8 @@ def main(argv=None):
     print(f"siglona profile on {name}, {n} worlds, compile={args.compile}{extra}")
     print(f"{'region':<26}{'wall ms':>10}{'GPU kernel ms':>15}{'GPU busy':>10}{'launches':>10}")
     for label, fn, calls in regions:
+        if label is None:
+            label = f"PPO update (one batch, {warm_update()})"
         r = measure(fn, calls, dev, args.top)
         out["regions"][label] = r
         print(f"{label:<26}{r['wall_ms']:>10.2f}{r['kernel_ms']:>15.2f}{r['busy']:>9.0%}{r['launches']:>10.0f}", flush=True)

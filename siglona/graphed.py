@@ -55,7 +55,7 @@ from torch import nn
 from .hostsync import where
 
 __all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "Identity", "generators",
-           "sync_debug"]
+           "sync_debug", "warn_fallback"]
 
 # objects of these packages are walked into for state (the env, its transforms and the policy)
 _WALK_PACKAGES = ("siglona", "torchrl", "tensordict.nn")
@@ -199,6 +199,18 @@ def sync_debug(device):
                 torch.cuda.set_sync_debug_mode(mode)
     for message, category, filename, lineno in others:
         warnings.warn_explicit(message, category, filename, lineno)
+
+
+def warn_fallback(what: str, then: str, err: Exception) -> None:
+    """One warning that ``what`` cannot be replayed as a CUDA graph, naming the error that started
+    ``err``'s chain (a failed capture raises several) and what happens instead (``then``)."""
+    first, seen = err, {id(err)}
+    while (nxt := first.__cause__ or first.__context__) is not None and id(nxt) not in seen:
+        first = nxt
+        seen.add(id(nxt))
+    last = "" if first is err else f"; then {type(err).__name__}: {str(err)[:200]}"
+    warnings.warn(f"{what} cannot be replayed as a CUDA graph ({type(first).__name__}: {str(first)[:900]}{last}); "
+                  f"{then}", stacklevel=3)
 
 
 def _release_generators(gens):
@@ -441,13 +453,7 @@ class GraphedCollector:
         return self.next_batch()
 
     def _give_up(self, err: Exception):
-        first, seen = err, {id(err)}  # the error that started the chain (a capture raises several)
-        while (nxt := first.__cause__ or first.__context__) is not None and id(nxt) not in seen:
-            first = nxt
-            seen.add(id(nxt))
-        then = "" if first is err else f"; then {type(err).__name__}: {str(err)[:200]}"
-        warnings.warn(f"algo.cudagraph_rollout: the rollout cannot be replayed as a CUDA graph "
-                      f"({type(first).__name__}: {str(first)[:900]}{then}); collecting eagerly")
+        warn_fallback("algo.cudagraph_rollout: the rollout", "collecting eagerly", err)
         self.graph_enabled = False
 
     @property

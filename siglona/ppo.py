@@ -69,6 +69,11 @@ class PPOConfig:
     # once as one CUDA graph and replayed (siglona.graphed.GraphedCollector); needs CUDA and
     # env.sync_free_reset=true; the first two batches run eagerly
     cudagraph_rollout: bool = False
+    # every epoch and minibatch of the update (after GAE) captured once as one CUDA graph and
+    # replayed (siglona.update_graph.UpdateGraph): minibatch order drawn on the GPU, the learning
+    # rate a GPU tensor; needs CUDA and the compiled loss (torch.compile's default mode then); the
+    # first two updates run eagerly
+    cudagraph_update: bool = False
     # mixed precision of the update: None (float32; TF32 products per matmul_precision) or "bf16"
     # (the loss's forward under torch.autocast(bfloat16); parameters, Adam, GAE and collection stay
     # float32, and the policy's outputs are cast back to float32). Not for recurrent policies.
@@ -160,15 +165,24 @@ class PPO:
         self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False,
                        deactivate_vmap=self.recurrent)
         self.rollout_policy = getattr(parts, "rollout_policy", None) or self.actor
-        self.lr = cfg.lr
+        cuda = torch.device(self.device).type == "cuda"
+        dist = torch.distributed
+        self.world_size = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+        self.rank = dist.get_rank() if self.world_size > 1 else 0
+        if cfg.cudagraph_update:
+            self._check_update_graph(cuda)
+        self._lr = float(cfg.lr)
+        # with the update graphed, the learning rate is a tensor on the device that Adam reads there
+        # (a float would be frozen into the graph) and the KL rule changes it in place
+        self._lr_t = torch.tensor(self._lr, device=self.device) if cfg.cudagraph_update else None
         params = list(self.loss.parameters())
         # one fused kernel for the whole parameter update on CUDA
-        self.optim = torch.optim.Adam(params, lr=self.lr, fused=torch.device(self.device).type == "cuda")
+        self.optim = torch.optim.Adam(params, lr=self._lr if self._lr_t is None else self._lr_t, fused=cuda)
         self._loss_fn = self.loss
         self._mark_step = False
         use_compile = cfg.compile
         if use_compile is None:
-            use_compile = torch.device(self.device).type == "cuda" and not self.recurrent
+            use_compile = cuda and not self.recurrent
         if use_compile:
             pads = [m for net in (self.actor, self.critic) for m in net.modules()
                     if getattr(m, "recurrent_backend", "scan") != "scan"]
@@ -176,10 +190,11 @@ class PPO:
                 raise ValueError("algo.compile needs policy.gru.backend=scan for a recurrent policy, "
                                  f"the GRU's is {pads[0].recurrent_backend!r} (its sequence splitting "
                                  "has data-dependent shapes)")
-            mode = cfg.compile_mode or ("reduce-overhead" if torch.device(self.device).type == "cuda" else "default")
+            # with the update graphed, the loss's CUDA graph is that one: no graph trees of its own
+            mode = cfg.compile_mode or ("reduce-overhead" if cuda and not cfg.cudagraph_update else "default")
             self._loss_fn = torch.compile(self.loss, mode=mode)
             # CUDA-graph trees: each minibatch's forward + backward is one step of the tree
-            self._mark_step = mode == "reduce-overhead" and torch.device(self.device).type == "cuda"
+            self._mark_step = mode == "reduce-overhead" and cuda
         if cfg.amp is not None and self.recurrent:
             raise ValueError("algo.amp does not support recurrent (gru) policies")
         self._amp = cfg.amp == "bf16"
@@ -208,13 +223,39 @@ class PPO:
         self.iteration = 0
         self.frames = 0
         self.meta: dict = {}  # strings saved with every checkpoint (resolved config, commit)
-        dist = torch.distributed
-        self.world_size = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-        self.rank = dist.get_rank() if self.world_size > 1 else 0
+        self.update_graph = None
+        if cfg.cudagraph_update:
+            from .update_graph import UpdateGraph
+
+            self.update_graph = UpdateGraph(self)
         if self.world_size > 1:
             # Same initial weights everywhere: rank 0's.
             for t in list(self.loss.parameters()) + [b for b in self.loss.buffers()]:
                 dist.broadcast(t.data, src=0)
+
+    def _check_update_graph(self, cuda: bool) -> None:
+        """The errors of ``algo.cudagraph_update``, each naming the option that conflicts."""
+        cfg = self.cfg
+        if self.recurrent:
+            raise ValueError("algo.cudagraph_update does not support recurrent (gru) policies")
+        if self.world_size > 1:
+            raise ValueError("algo.cudagraph_update does not support distributed training (its gradient "
+                             "all-reduce runs outside a graph)")
+        if cfg.amp is not None:
+            raise ValueError("algo.cudagraph_update does not support algo.amp")
+        if cfg.compile is False:
+            raise ValueError("algo.cudagraph_update needs the compiled loss (algo.compile true or null): "
+                             "TorchRL's eager loss reads the entropy on the host")
+        if cfg.compile_mode not in (None, "default", "max-autotune-no-cudagraphs"):
+            raise ValueError(f"algo.cudagraph_update captures the loss in its own graph: algo.compile_mode "
+                             f"must be null, default or max-autotune-no-cudagraphs, got {cfg.compile_mode!r}")
+        if not cuda:
+            raise ValueError(f"algo.cudagraph_update needs a CUDA device, the env is on {self.device}")
+
+    @property
+    def lr(self) -> float:
+        """Adam's learning rate now (a host read of the device tensor with ``algo.cudagraph_update``)."""
+        return float(self._lr_t) if self._lr_t is not None else self._lr
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -241,8 +282,7 @@ class PPO:
                           "start from zero", stacklevel=2)
         self.iteration = int(state["iteration"])
         self.frames = int(state["frames"])
-        self.lr = float(state["lr"])
-        self._set_lr(self.lr)
+        self._set_lr(float(state["lr"]))
         if self.set_extra_state is not None and "extra" in state:
             self.set_extra_state(state["extra"])
         elif self.set_extra_state is not None:
@@ -262,9 +302,34 @@ class PPO:
 
     # -- the algorithm -------------------------------------------------------------------------
     def _set_lr(self, lr: float):
-        self.lr = lr
-        for group in self.optim.param_groups:
-            group["lr"] = lr
+        self._lr = float(lr)
+        if self._lr_t is not None:
+            self._lr_t.fill_(self._lr)
+        for group in self.optim.param_groups:  # the tensor again after a loaded optimiser state
+            group["lr"] = self._lr if self._lr_t is None else self._lr_t
+
+    def _adapt_lr(self, kl: torch.Tensor):
+        """The KL-adaptive rule after a minibatch (rsl_rl's): the rate / 1.5 (at least ``lr_min``)
+        when the mean KL exceeds twice ``desired_kl``, x 1.5 (at most ``lr_max``) when it lies in
+        (0, desired_kl / 2). With the learning rate on the device the rule runs there, else on the
+        host (one read of the KL per minibatch)."""
+        cfg = self.cfg
+        kl_t = kl.detach().float().mean()
+        if self.world_size > 1:  # every rank takes the same learning-rate decision
+            torch.distributed.all_reduce(kl_t)
+            kl_t = kl_t / self.world_size
+        if self._lr_t is not None:
+            lr = self._lr_t
+            down = torch.clamp(lr / 1.5, min=cfg.lr_min)
+            up = torch.clamp(lr * 1.5, max=cfg.lr_max)
+            small = (kl_t > 0.0) & (kl_t < 0.5 * cfg.desired_kl)
+            lr.copy_(torch.where(kl_t > 2.0 * cfg.desired_kl, down, torch.where(small, up, lr)))
+            return
+        kl_f = float(kl_t)
+        if kl_f > 2.0 * cfg.desired_kl:
+            self._set_lr(max(cfg.lr_min, self._lr / 1.5))
+        elif 0.0 < kl_f < 0.5 * cfg.desired_kl:
+            self._set_lr(min(cfg.lr_max, self._lr * 1.5))
 
     def _allreduce_grads(self):
         """Average the gradients over ranks in one flat all-reduce (DDP's result, explicitly)."""
@@ -331,6 +396,23 @@ class PPO:
         keys = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
         return list(dict.fromkeys(keys + [tk.advantage, tk.value_target, tk.value]))
 
+    def _sgd_step(self, mb: TensorDictBase, sums: dict) -> None:
+        """One minibatch: loss and gradients, the gradients' all-reduce (distributed), their clip,
+        Adam's step, the KL-adaptive learning rate; adds the logged values to ``sums``."""
+        cfg = self.cfg
+        out = self._loss_backward(mb)
+        if self.world_size > 1:
+            self._allreduce_grads()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
+        self.optim.step()
+        if cfg.kl_adaptive and "kl_approx" in out.keys():
+            self._adapt_lr(out["kl_approx"])
+        for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx",
+                    "clip_fraction", "ESS"):
+            if key in out.keys():
+                sums[key] = sums.get(key, 0.0) + out[key].detach().float().mean()
+        sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach()
+
     def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active in the minibatches
         (train mode) and off in collection and GAE; the observation statistics are updated after
@@ -342,34 +424,16 @@ class PPO:
         self._train_mode(True)
         data = batch if self.recurrent else batch.reshape(-1)
         data = data.select(*self._minibatch_keys(), strict=False)
-        self.buffer.empty()
-        self.buffer.extend(data)
-        sums: dict[str, torch.Tensor] = {}
-        count = 0
-        for _ in range(cfg.epochs):
-            for _ in range(len(self.buffer) // self.minibatch):
-                mb = self.buffer.sample()
-                out = self._loss_backward(mb)
-                if self.world_size > 1:
-                    self._allreduce_grads()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
-                self.optim.step()
-                if cfg.kl_adaptive and "kl_approx" in out.keys():
-                    kl_t = out["kl_approx"].detach().float().mean()
-                    if self.world_size > 1:  # every rank takes the same learning-rate decision
-                        torch.distributed.all_reduce(kl_t)
-                        kl_t = kl_t / self.world_size
-                    kl = float(kl_t)  # one sync per minibatch, not per env step
-                    if kl > 2.0 * cfg.desired_kl:
-                        self._set_lr(max(cfg.lr_min, self.lr / 1.5))
-                    elif 0.0 < kl < 0.5 * cfg.desired_kl:
-                        self._set_lr(min(cfg.lr_max, self.lr * 1.5))
-                for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx",
-                            "clip_fraction", "ESS"):
-                    if key in out.keys():
-                        sums[key] = sums.get(key, 0.0) + out[key].detach().float().mean()
-                sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach()
-                count += 1
+        if self.update_graph is not None:
+            sums, count = self.update_graph.run(data)
+        else:
+            self.buffer.empty()
+            self.buffer.extend(data)
+            sums, count = {}, 0
+            for _ in range(cfg.epochs):
+                for _ in range(len(self.buffer) // self.minibatch):
+                    self._sgd_step(self.buffer.sample(), sums)
+                    count += 1
         if self.normalizer is not None:
             self.normalizer.update(batch)
         self._train_mode(False)
@@ -457,7 +521,7 @@ class PPO:
                         extra = " ".join(f"{name}={logs[k]:.3f}" for k, name in keys.items() if k in logs)
                         print(f"[it {self.iteration} | {self.frames:.3e} frames | {logs['time_s']:.0f}s] "
                               f"r={logs['reward_step_mean']:.4f} fps={logs['fps']:.0f} "
-                              f"collect_fps={logs['fps_collect']:.0f} lr={self.lr:.1e} {extra}", flush=True)
+                              f"collect_fps={logs['fps_collect']:.0f} lr={logs['lr']:.1e} {extra}", flush=True)
                 t_last = now
                 if bar is not None:
                     bar.update(1)

@@ -9,7 +9,7 @@
 [ -n "$SKIP_INSTALL" ] || bash .gpu/p4/install.sh > $OUT/install.txt 2>&1 || { tail -5 $OUT/install.txt; exit 1; }
 source "$(dirname "$0")/common.sh"
 if [ "${TEST_S:-200}" -gt 0 ]; then  # TEST_S=0 skips it (timeout 0 would mean no limit)
-  timeout ${TEST_S:-200} python -m pytest -x -q -s -p no:cacheprovider tests/test_graphed.py -k replays 2>&1 \
+  timeout ${TEST_S:-200} python -m pytest -q -s -p no:cacheprovider tests/test_graphed.py tests/test_update_graph.py -k replays 2>&1 \
     | filt | tail -60 > $OUT/graph_test.txt
   echo "== graph test exit $? at $(el)s" >> $L
   tail -3 $OUT/graph_test.txt >> $L
@@ -18,15 +18,19 @@ if [ "${DIAG_S:-0}" -gt 0 ]; then
   timeout ${DIAG_S} python tools/device/graph_diag.py 64 streams 2>&1 | filt | grep -v "^Warp\|^   " > $OUT/diag.txt
   echo "== diag exit $? at $(el)s" >> $L
 fi
-NWORLD=${NWORLD:-8192} ROWS=${ROWS:-"physics siglona_collect_compile siglona_ppo_compile"} ITERS=${ITERS:-5} \
-  SETS=${SETS:-"defaults|$SPEED_OPTS env.sync_free_reset=true algo.cudagraph_rollout=true"} \
+NWORLD=${NWORLD:-8192}; export NWORLD  # the profile below runs at it too
+EVERY="$SPEED_OPTS env.sync_free_reset=true algo.cudagraph_rollout=true"  # SETS may name it: "EVERY|EVERY algo.cudagraph_update=true"
+[ -z "$SETS" ] || SETS=${SETS//EVERY/$EVERY}
+ROWS=${ROWS:-"physics siglona_collect_compile siglona_ppo_compile"} ITERS=${ITERS:-5} \
+  SETS=${SETS:-"defaults|$EVERY"} \
   LIMIT=${LIMIT:-290} bash "$(dirname "$0")/speed_options.sh" > /dev/null
 # each set's bench output (a failed capture's warning names its first error) comes back too
 mkdir -p $OUT/options && for f in /tmp/options/*.txt; do tail -c 20000 "$f" > $OUT/options/$(basename "$f"); done
-grep -h "cudagraph_rollout\|Warning" /tmp/options/*.txt | sort | uniq -c | head -20 >> $L
+grep -h "cudagraph_rollout\|cudagraph_update\|Warning" /tmp/options/*.txt | sort | uniq -c | head -20 >> $L
 if [ "${PROFILE_S:-190}" -gt 0 ]; then
   timeout ${PROFILE_S:-190} python benchmarks/profile_iteration.py --num-envs $NWORLD --compile --top 30 \
-    --set $SPEED_OPTS env.sync_free_reset=true algo.cudagraph_rollout=true 2>&1 | filt | grep -v "^Warp\|^   " > $OUT/profile.txt
+    --set $EVERY ${PROFILE_SET:-} 2>&1 | filt \
+    | grep -v '^Warp\|^ *[A-Z"/]' > $OUT/profile.txt  # not Warp's banner; the top ops' lines start with numbers
   echo "== profile exit $? at $(el)s" >> $L
 fi
 tail -c 6000 $L

@@ -1,0 +1,208 @@
+"""algo.cudagraph_update (siglona.update_graph): the update's steps with the minibatch order drawn on
+the device and the learning rate as a tensor. On the CPU they run without a graph and must give
+the replay buffer's update for the same minibatches; the replay itself is checked on CUDA."""
+
+import types
+
+import pytest
+import torch
+
+from siglona.modules import build_policy
+from siglona.ppo import PPO, PPOConfig, load_checkpoint, save_checkpoint
+from siglona.update_graph import UpdateGraph, permutations
+
+from _dummy_env import requires_cuda
+from test_training import FLAT_POLICY, PointMass
+
+BASE = dict(steps_per_env=8, num_minibatches=2, epochs=3, lr=1e-2, entropy_coeff=0.0, desired_kl=1e-3,
+            lr_min=2e-3, lr_max=2e-2)
+
+
+def _twins(monkeypatch, tmp_path, env, device="cpu", **extra):
+    """A PPO of the replay buffer and one of algo.cudagraph_update with the same weights. On the
+    CPU the second is built with the option's device check skipped: the same steps, no graph."""
+    torch.manual_seed(0)
+    spec = dict(observation_spec=env.observation_spec)
+    parts_a = build_policy(FLAT_POLICY, env.action_spec, **spec)
+    parts_b = build_policy(FLAT_POLICY, env.action_spec, **spec)
+    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
+    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
+    if device != "cpu":
+        for parts in (parts_a, parts_b):
+            parts.actor.to(device), parts.critic.to(device)
+    a = PPO(env, parts_a, PPOConfig(**BASE, **extra), run_dir=tmp_path / "a", progress=False)
+    if device == "cpu":
+        monkeypatch.setattr(PPO, "_check_update_graph", lambda self, cuda: None)
+    b = PPO(env, parts_b, PPOConfig(**BASE, **extra, cudagraph_update=True), run_dir=tmp_path / "b",
+            progress=False)
+    return a, b
+
+
+def _batch(env, actor, steps=8):
+    with torch.no_grad():
+        return env.rollout(steps, actor, break_when_any_done=False, auto_reset=True)
+
+
+def test_permutations_are_uniform_permutations_of_every_row():
+    torch.manual_seed(0)
+    perms = permutations(400, 6, "cpu")
+    assert perms.shape == (400, 6) and perms.dtype == torch.int64
+    assert torch.equal(perms.sort(dim=1).values, torch.arange(6).expand(400, 6))
+    # each index lands in each place about equally often (400 / 6 each; 6 sigma is 44)
+    counts = torch.stack([(perms == i).sum(0) for i in range(6)])
+    assert (counts - 400 / 6).abs().max() < 44, counts
+
+
+@pytest.mark.parametrize("kl_adaptive", [True, False])
+def test_steps_with_the_buffers_minibatches_give_the_buffers_update(monkeypatch, tmp_path, kl_adaptive):
+    """The graph's steps (minibatches sliced from device-drawn permutations, Adam's learning rate a
+    tensor, the KL rule on the device), given the minibatches that TorchRL's replay buffer drew,
+    give the replay buffer's update: the same losses, weights and learning rate, to the float32
+    round-off of the rate tensor. With the KL rule, one update only: from the second on, the
+    first minibatch's KL is 0 in one run and a round-off above 0 in the other, and the rule
+    (rate x 1.5 for a KL in (0, desired_kl / 2)) parts them."""
+    env = PointMass(n=32)
+    a, b = _twins(monkeypatch, tmp_path, env, kl_adaptive=kl_adaptive)
+    assert b.update_graph is not None and not b.update_graph.graph_enabled  # no graph on the CPU
+    assert b.optim.param_groups[0]["lr"] is b._lr_t
+    drawn = []
+    sample = a.buffer.sample
+
+    def recording():
+        mb, info = sample(return_info=True)
+        drawn.append(info["index"])
+        return mb
+
+    monkeypatch.setattr(a.buffer, "sample", recording)
+    for it in range(1 if kl_adaptive else 3):
+        batch = _batch(env, a.actor)
+        drawn.clear()
+        logs_a = a._update(batch.clone())
+        perms = torch.cat(drawn).reshape(BASE["epochs"], -1)  # 2 minibatches of 128 = the batch, per epoch
+        assert torch.equal(perms.sort(dim=1).values, torch.arange(256).expand_as(perms))
+        monkeypatch.setattr("siglona.update_graph.permutations", lambda e, n, d, p=perms: p)
+        logs_b = b._update(batch.clone())
+        assert torch.equal(b.update_graph.last_permutations, perms)
+        for k in ("loss_objective", "loss_critic", "kl_approx", "grad_norm"):
+            torch.testing.assert_close(logs_b[k], logs_a[k], rtol=1e-4, atol=1e-6, msg=f"iteration {it}: {k}")
+        for (name, x), y in zip(a.loss.state_dict().items(), b.loss.state_dict().values()):
+            torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-6, msg=f"iteration {it}: {name}")
+        assert b.lr == pytest.approx(a.lr, rel=1e-6)
+    assert (a.lr != BASE["lr"]) == kl_adaptive  # the KL rule did change the rate
+
+
+def test_steps_read_nothing_on_the_host(monkeypatch, tmp_path):
+    """The graph's steps (sampling, loss, backward, clip, Adam, the KL rule, the sums) read no device
+    value on the host, found at the dispatcher on the CPU (siglona.hostsync): the only reads are
+    inside Adam's step, whose CPU form keeps its step counters (and reads a tensor rate) on the
+    host; fused Adam keeps both on the GPU. The eager update reads the KL once per minibatch."""
+    import inspect
+
+    from siglona.hostsync import HostReads
+
+    env = PointMass(n=32)
+    a, b = _twins(monkeypatch, tmp_path, env, kl_adaptive=True)
+    batch = _batch(env, b.actor)
+    for ppo in (a, b):
+        ppo._update(batch.clone())  # Adam's state exists from here on
+    with torch.no_grad():
+        b.gae(batch)
+    data = batch.reshape(-1).select(*b._minibatch_keys(), strict=False)
+    src, first = inspect.getsourcelines(PPO._sgd_step)
+    step_line = f"ppo.py:{first + next(i for i, line in enumerate(src) if 'self.optim.step()' in line)} (_sgd_step)"
+    perms = permutations(3, 256, "cpu")
+    found = {}
+    for name, ppo in (("eager", a), ("graph", b)):
+        with HostReads() as reads:
+            UpdateGraph.steps(types.SimpleNamespace(ppo=ppo, minibatches=b.update_graph.minibatches), data, perms)
+        found[name] = [r.where.split(" <- ")[0] for r in reads.found]
+    assert found["graph"] and all(w.endswith(step_line) for w in found["graph"]), found["graph"]
+    kl_reads = [w for w in found["eager"] if not w.endswith(step_line)]
+    assert len(kl_reads) == 6 and all("(_adapt_lr)" in w for w in kl_reads), kl_reads  # 3 epochs x 2 minibatches
+
+
+def test_kl_rule_on_the_device_is_the_host_rule(monkeypatch, tmp_path):
+    """The KL-adaptive learning rate computed with torch.where on the rate tensor takes the host
+    rule's decisions (a float64 reference here) through all three branches and both clamps."""
+    env = PointMass(n=8)
+    a, b = _twins(monkeypatch, tmp_path, env, kl_adaptive=True)
+    cfg, ref, seen = b.cfg, BASE["lr"], []
+    kls = [0.0, 1e-4, 1e-4, 1e-4, 5e-3, 5e-3, 5e-3, 5e-3, 5e-3, 5e-3, 5e-3, 1e-3, 4e-4, 6e-4, 2.1e-3, -1e-4, 5e-4]
+    for kl in kls:
+        if kl > 2.0 * cfg.desired_kl:
+            ref = max(cfg.lr_min, ref / 1.5)
+        elif 0.0 < kl < 0.5 * cfg.desired_kl:
+            ref = min(cfg.lr_max, ref * 1.5)
+        seen.append(ref)
+        for ppo in (a, b):
+            ppo._adapt_lr(torch.full((5, 1), kl))
+            assert ppo.lr == pytest.approx(ref, rel=1e-6), (kl, ppo is b)
+        assert b.optim.param_groups[0]["lr"] is b._lr_t
+    assert min(seen) == cfg.lr_min and max(seen) == cfg.lr_max  # both clamps were reached
+    assert len(set(seen)) > 4
+
+
+def test_checkpoint_keeps_the_rate_tensor_in_adam(monkeypatch, tmp_path):
+    """A checkpoint of a graphed-update run loads (weights_only) into a new one: the rate and Adam's
+    moments come back, and Adam reads the run's own rate tensor again (a graph reads that one)."""
+    env = PointMass(n=16)
+    _, b = _twins(monkeypatch, tmp_path, env)
+    b._update(_batch(env, b.actor))
+    b._set_lr(4e-3)
+    save_checkpoint(tmp_path / "c.pt", b.state_dict())
+    _, c = _twins(monkeypatch, tmp_path, env)
+    c.load_state_dict(load_checkpoint(tmp_path / "c.pt"))
+    assert c.lr == pytest.approx(4e-3)
+    assert all(g["lr"] is c._lr_t for g in c.optim.param_groups)
+    for (k, x), y in zip(b.optim.state_dict()["state"].items(), c.optim.state_dict()["state"].values()):
+        torch.testing.assert_close(y["exp_avg"], x["exp_avg"], msg=str(k))
+
+
+def test_update_graph_options_are_checked(tmp_path):
+    env = PointMass(n=8)
+    parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
+    cases = [(dict(compile=False), "needs the compiled loss"),
+             (dict(compile_mode="reduce-overhead"), "compile_mode must be null, default"),
+             (dict(amp="bf16"), "does not support algo.amp"),
+             ({}, "cudagraph_update needs a CUDA device")]
+    for extra, match in cases:
+        with pytest.raises(ValueError, match=match):
+            PPO(env, parts, PPOConfig(cudagraph_update=True, **extra), run_dir=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="warmup must be >= 2"):
+        UpdateGraph(types.SimpleNamespace(device="cpu"), warmup=1)
+
+
+@requires_cuda
+def test_update_replays_equal_the_eager_steps(tmp_path):  # pragma: no cover - CUDA only
+    """On CUDA: after two eager updates the third is captured and replayed, and every update equals
+    the same steps run eagerly (by a twin with the graph off) on the minibatch order the graph drew."""
+    cpu_env = PointMass(n=64)
+    cuda_env = types.SimpleNamespace(device=torch.device("cuda"), batch_size=cpu_env.batch_size)
+    torch.manual_seed(0)
+    spec = dict(observation_spec=cpu_env.observation_spec)
+    rollout = build_policy(FLAT_POLICY, cpu_env.action_spec, **spec)  # the data's policy, on the CPU
+    ppos = []
+    for _ in range(2):
+        parts = build_policy(FLAT_POLICY, cpu_env.action_spec, **spec)
+        parts.actor.load_state_dict(rollout.actor.state_dict())
+        parts.critic.load_state_dict(rollout.critic.state_dict())
+        parts.actor.to("cuda"), parts.critic.to("cuda")
+        ppos.append(PPO(cuda_env, parts, PPOConfig(**BASE, kl_adaptive=True, cudagraph_update=True),
+                            run_dir=tmp_path / str(len(ppos)),
+                        progress=False))
+    eager, graphed = ppos
+    eager.update_graph.graph_enabled = False
+    for it in range(5):
+        batch = _batch(cpu_env, rollout.actor).to("cuda")
+        logs_g = graphed._update(batch.clone())
+        perms = graphed.update_graph.last_permutations.clone()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("siglona.update_graph.permutations", lambda e, n, d, p=perms: p)
+            logs_e = eager._update(batch.clone())
+        for k in ("loss_objective", "loss_critic", "grad_norm"):
+            torch.testing.assert_close(logs_g[k], logs_e[k], rtol=1e-4, atol=1e-5, msg=f"update {it}: {k}")
+        for (name, x), y in zip(eager.loss.state_dict().items(), graphed.loss.state_dict().values()):
+            torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-5, msg=f"update {it}: {name}")
+        assert graphed.lr == pytest.approx(eager.lr, rel=1e-5)
+        assert graphed.update_graph.captured == (it >= 2), it
+    assert not eager.update_graph.captured
