@@ -491,6 +491,8 @@ class PPO:
                     torch.cuda.synchronize(self.device)
                 t_collect = time.perf_counter()
                 train_logs = self._update(batch)
+                if cfg.cudagraph_update:  # a replay returns at once: the iteration ends with its GPU work
+                    torch.cuda.synchronize(self.device)
                 if self.world_size > 1 and hasattr(getattr(self.env, "base_env", self.env), "sync_distributed"):
                     getattr(self.env, "base_env", self.env).sync_distributed()
                 self.iteration += 1

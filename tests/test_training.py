@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from siglona.config import ConfigError
+from siglona.config import ConfigError, from_dict
 from siglona.modules import build_policy
 from siglona.ppo import PPO, PPOConfig, load_checkpoint
 
@@ -185,6 +185,25 @@ def test_each_experiment_differs_from_siglona_only_where_intended(experiment, ex
     diff = {k: other.get(k) for k in set(base) | set(other) if base.get(k) != other.get(k)}
     diff.pop("run_name")
     assert diff == expected
+
+
+@pytest.mark.parametrize("experiment", ["siglona", "no_bs_noise"])
+def test_speed_preset_turns_on_the_timed_options_only(experiment, tmp_path):
+    """+speed=graphs sets the opt-in options that the bench timed together on a GPU (README,
+    thirty-eighth session) and nothing else; on the CPU the graphs refuse by name."""
+    from omegaconf import OmegaConf
+
+    base = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}"]), resolve=False))
+    fast = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}", "+speed=graphs"]), resolve=False))
+    diff = {k: fast.get(k) for k in set(base) | set(fast) if base.get(k) != fast.get(k)}
+    assert diff == {"task.compile_reset": True, "task.compile_controller": True, "perception.noise.compile": True,
+                    "perception.blind_spot.compile": True, "perception.history.compile": True,
+                    "env.sync_free_reset": True, "algo.cudagraph_rollout": True, "algo.cudagraph_update": True}
+    algo = from_dict(PPOConfig, _cfg(["+speed=graphs"]).algo, "algo")
+    env = PointMass(n=8)
+    parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
+    with pytest.raises(ValueError, match="cudagraph_update needs a CUDA device"):
+        PPO(env, parts, algo, run_dir=tmp_path, progress=False)
 
 
 def test_resume_restores_weights_and_counters_exactly(tmp_path):

@@ -30,7 +30,7 @@ grep -h "cudagraph_rollout\|cudagraph_update\|Warning" /tmp/options/*.txt | sort
 if [ "${PROFILE_S:-190}" -gt 0 ]; then
   timeout ${PROFILE_S:-190} python benchmarks/profile_iteration.py --num-envs $NWORLD --compile --top 30 \
     --set $EVERY ${PROFILE_SET:-} 2>&1 | filt \
-    | grep -v '^Warp\|^ *[A-Z"/]' > $OUT/profile.txt  # not Warp's banner; the top ops' lines start with numbers
+    | grep -v '^Warp\|^   [A-Z]\|^     ["/]' > $OUT/profile.txt  # not Warp's banner (the top ops' lines are indented too)
   echo "== profile exit $? at $(el)s" >> $L
 fi
 tail -c 6000 $L
