@@ -241,8 +241,6 @@ class PPO:
         if self.world_size > 1:
             raise ValueError("algo.cudagraph_update does not support distributed training (its gradient "
                              "all-reduce runs outside a graph)")
-        if cfg.amp is not None:
-            raise ValueError("algo.cudagraph_update does not support algo.amp")
         if cfg.compile is False:
             raise ValueError("algo.cudagraph_update needs the compiled loss (algo.compile true or null): "
                              "TorchRL's eager loss reads the entropy on the host")
@@ -357,7 +355,10 @@ class PPO:
         return set_recurrent_mode(True) if self.recurrent else contextlib.nullcontext()
 
     def _backward(self, fn, mb: TensorDictBase) -> TensorDictBase:
-        amp = torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self._amp)
+        # no cache of cast weights when the update is a CUDA graph: a graph must not keep tensors
+        # that autocast would cast again after the optimiser step
+        amp = torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self._amp,
+                             cache_enabled=not self.cfg.cudagraph_update)
         with self._recurrent_mode(), amp:
             out = fn(mb)
         total = out["loss_objective"] + out["loss_critic"]

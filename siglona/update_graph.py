@@ -28,7 +28,7 @@ once and from then on runs each update as one replay:
 
 It needs the compiled loss (``algo.compile`` true or null, in torch.compile's ``default`` mode:
 the loss's CUDA graph is this one): eagerly, TorchRL's loss checks the entropy for ``inf`` on
-the host.
+the host. ``algo.amp=bf16`` runs the loss under autocast without its cache of cast weights.
 """
 
 from __future__ import annotations

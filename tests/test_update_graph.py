@@ -53,16 +53,16 @@ def test_permutations_are_uniform_permutations_of_every_row():
     assert (counts - 400 / 6).abs().max() < 44, counts
 
 
-@pytest.mark.parametrize("kl_adaptive", [True, False])
-def test_steps_with_the_buffers_minibatches_give_the_buffers_update(monkeypatch, tmp_path, kl_adaptive):
+@pytest.mark.parametrize("kl_adaptive,amp", [(True, None), (False, None), (False, "bf16")])
+def test_steps_with_the_buffers_minibatches_give_the_buffers_update(monkeypatch, tmp_path, kl_adaptive, amp):
     """The graph's steps (minibatches sliced from device-drawn permutations, Adam's learning rate a
     tensor, the KL rule on the device), given the minibatches that TorchRL's replay buffer drew,
     give the replay buffer's update: the same losses, weights and learning rate, to the float32
-    round-off of the rate tensor. With the KL rule, one update only: from the second on, the
-    first minibatch's KL is 0 in one run and a round-off above 0 in the other, and the rule
-    (rate x 1.5 for a KL in (0, desired_kl / 2)) parts them."""
+    round-off of the rate tensor (also under bf16 autocast). With the KL rule, one update only:
+    from the second on, the first minibatch's KL is 0 in one run and a round-off above 0 in the
+    other, and the rule (rate x 1.5 for a KL in (0, desired_kl / 2)) parts them."""
     env = PointMass(n=32)
-    a, b = _twins(monkeypatch, tmp_path, env, kl_adaptive=kl_adaptive)
+    a, b = _twins(monkeypatch, tmp_path, env, kl_adaptive=kl_adaptive, amp=amp)
     assert b.update_graph is not None and not b.update_graph.graph_enabled  # no graph on the CPU
     assert b.optim.param_groups[0]["lr"] is b._lr_t
     drawn = []
@@ -163,7 +163,6 @@ def test_update_graph_options_are_checked(tmp_path):
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
     cases = [(dict(compile=False), "needs the compiled loss"),
              (dict(compile_mode="reduce-overhead"), "compile_mode must be null, default"),
-             (dict(amp="bf16"), "does not support algo.amp"),
              ({}, "cudagraph_update needs a CUDA device")]
     for extra, match in cases:
         with pytest.raises(ValueError, match=match):
@@ -173,9 +172,11 @@ def test_update_graph_options_are_checked(tmp_path):
 
 
 @requires_cuda
-def test_update_replays_equal_the_eager_steps(tmp_path):  # pragma: no cover - CUDA only
+@pytest.mark.parametrize("amp", [None, "bf16"])
+def test_update_replays_equal_the_eager_steps(tmp_path, amp):  # pragma: no cover - CUDA only
     """On CUDA: after two eager updates the third is captured and replayed, and every update equals
-    the same steps run eagerly (by a twin with the graph off) on the minibatch order the graph drew."""
+    the same steps run eagerly (by a twin with the graph off) on the minibatch order the graph drew;
+    in float32 and under bf16 autocast (which then keeps no cache of cast weights)."""
     cpu_env = PointMass(n=64)
     cuda_env = types.SimpleNamespace(device=torch.device("cuda"), batch_size=cpu_env.batch_size)
     torch.manual_seed(0)
@@ -187,7 +188,7 @@ def test_update_replays_equal_the_eager_steps(tmp_path):  # pragma: no cover - C
         parts.actor.load_state_dict(rollout.actor.state_dict())
         parts.critic.load_state_dict(rollout.critic.state_dict())
         parts.actor.to("cuda"), parts.critic.to("cuda")
-        ppos.append(PPO(cuda_env, parts, PPOConfig(**BASE, kl_adaptive=True, cudagraph_update=True),
+        ppos.append(PPO(cuda_env, parts, PPOConfig(**BASE, kl_adaptive=True, amp=amp, cudagraph_update=True),
                             run_dir=tmp_path / str(len(ppos)),
                         progress=False))
     eager, graphed = ppos

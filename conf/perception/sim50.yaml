@@ -12,12 +12,12 @@ noise:
   max_delay_s: 0.05
   drop_prob: 0.05
   refresh_steps: [1, 2]
-  compile: false   # torch.compile the noise step (opt-in, not yet timed on a GPU)
+  compile: false   # torch.compile the noise step (opt-in; timed only with the others of +speed=graphs)
 blind_spot:
   enabled: true
   sigma: 0.01
   d_max: 0.10
-  compile: false   # torch.compile the blind-spot step (opt-in, not yet timed on a GPU)
+  compile: false   # torch.compile the blind-spot step (opt-in; timed only with the others of +speed=graphs)
 measurement:
   period: 10
   latency: 10
@@ -27,4 +27,4 @@ history:
   long_len: 10
   long_stride: 10
   pad: zero
-  compile: false   # torch.compile the history's step and reset (opt-in, not yet timed on a GPU)
+  compile: false   # torch.compile the history's step and reset (opt-in; timed only with the others of +speed=graphs)

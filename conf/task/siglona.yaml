@@ -12,8 +12,8 @@ controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
 compile: null             # torch.compile the task's torch code after the physics of each step; null: on for CUDA
 compile_mode: null        # its torch.compile mode (null: default; reduce-overhead: CUDA graphs where inductor records them)
-compile_reset: false      # the reset's maths compiled too: object and targets, camera, Go2 state and fields, first observation, and TorchRL's merge of the reset into the step's data (opt-in, untimed on a GPU)
-compile_controller: false # the low-level controller's step before the physics compiled: frame, history, controller, joint targets (opt-in, untimed on a GPU)
+compile_reset: false      # the reset's maths compiled too: object and targets, camera, Go2 state and fields, first observation, and TorchRL's merge of the reset into the step's data (opt-in; timed only with the others of +speed=graphs)
+compile_controller: false # the low-level controller's step before the physics compiled: frame, history, controller, joint targets (opt-in; timed only with the others of +speed=graphs)
 objects:
   names: [cuboid, sphere, cylinder, box, basket]
   variants: 32
