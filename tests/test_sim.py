@@ -141,6 +141,29 @@ def test_contacts_match_mujoco_c(converged_model, sim):
     assert flags[0].all() and not flags[1].any()
 
 
+def test_contact_table_matches_a_numpy_reference():
+    """contact_table against a NumPy loop over the slots: used slots (below nacon)
+    within the margin mark both geoms of their world; unused slots hold world 0, geom 0, dist 0, as
+    MuJoCo Warp leaves them (seen on a CPU sim: every slot past nacon), and mark nothing."""
+    from siglona.envs.sim import contact_table
+
+    rng = np.random.default_rng(0)
+    nworld, ngeom, n, nacon = 5, 7, 40, 23
+    geom = rng.integers(0, ngeom, size=(n, 2))
+    world = rng.integers(0, nworld, size=n)
+    dist = rng.uniform(-0.01, 0.004, size=n)
+    geom[nacon:], world[nacon:], dist[nacon:] = 0, 0, 0.0
+    expect = np.zeros((nworld, ngeom), dtype=bool)
+    for i in range(nacon):
+        if dist[i] < 1e-3:
+            expect[world[i], geom[i, 0]] = expect[world[i], geom[i, 1]] = True
+    got = contact_table(torch.from_numpy(geom).int(), torch.from_numpy(world).int(),
+                        torch.from_numpy(dist).float(), torch.tensor(nacon, dtype=torch.int32), nworld, ngeom)
+    assert got.dtype == torch.bool and got.shape == (nworld, ngeom)
+    np.testing.assert_array_equal(got.numpy(), expect)
+    assert expect.sum() > 5 and (dist[:nacon] >= 1e-3).any()  # both kinds of used slot occur
+
+
 def test_restitution_mapping():
     e = torch.tensor([0.0, 0.1, 0.5, 0.9])
     zeta = restitution_to_damping_ratio(e)

@@ -67,6 +67,31 @@ def _warp_stream(ts: "torch.cuda.Stream"):
     return w
 
 
+_SPARE_SLOTS = 4096  # where contact_table's unused contact slots write, spread out
+
+
+def contact_table(geom: torch.Tensor, world: torch.Tensor, dist: torch.Tensor, nacon: torch.Tensor,
+                  nworld: int, ngeom: int) -> torch.Tensor:
+    """Which geoms of which world touch something: bool [nworld, ngeom] from MuJoCo Warp's contact
+    arrays of the whole batch (``geom`` [n, 2], ``world`` [n], ``dist`` [n]; the first ``nacon``
+    slots hold contacts). A contact counts when its slot is used and ``dist < 1e-3`` (the margin
+    included). Sync-free: ``nacon`` stays a device scalar. The flags are plain stores of True, and
+    the slots that do not count store into spare entries past the table, spread over them: adding
+    every slot into the table (as this did until the thirty-eighth session) sent the unused slots,
+    which name world 0 and geom 0, to one element, a serialised atomic add each on a GPU."""
+    n = geom.shape[0]
+    slots = torch.arange(n, device=geom.device)
+    counts = (slots < nacon) & (dist < 1e-3)
+    size = nworld * ngeom
+    spare = size + slots % _SPARE_SLOTS
+    w = world.long().clamp(0, nworld - 1) * ngeom
+    table = torch.zeros(size + _SPARE_SLOTS, dtype=torch.bool, device=geom.device)
+    for col in range(2):
+        g = geom[:, col].long().clamp(0, ngeom - 1)
+        table.index_fill_(0, torch.where(counts, w + g, spare), True)
+    return table[:size].view(nworld, ngeom)
+
+
 class WarpSim:
     """Batched MuJoCo Warp simulation of one ``mujoco.MjModel``.
 
@@ -367,21 +392,12 @@ class WarpSim:
         return bad | (self.qvel.abs() > self.cfg.max_qvel).any(-1)
 
     def geom_contacts(self, geom_ids: torch.Tensor) -> torch.Tensor:
-        """Per-world contact flags for the given geoms (bool [nworld, len(geom_ids)]).
-
-        Scatters the active contacts (index < nacon, dist < 0 margin included) of the whole batch
-        into a [nworld, ngeom] table on device.
-        """
-        ngeom = self.mjm.ngeom
-        n = self._contact_geom.shape[0]
-        active = torch.arange(n, device=self.device) < self._nacon[0]
-        active = active & (self._contact_dist < 1e-3)
-        table = torch.zeros(self.nworld * ngeom, device=self.device, dtype=torch.float32)
-        world = self._contact_world.long().clamp(0, self.nworld - 1)
-        for col in range(2):
-            g = self._contact_geom[:, col].long().clamp(0, ngeom - 1)
-            table.index_add_(0, world * ngeom + g, active.float())
-        return table.view(self.nworld, ngeom)[:, geom_ids] > 0
+        """Per-world contact flags for the given geoms (bool [nworld, len(geom_ids)]): the active
+        contacts of the whole batch (index < nacon, dist < 1e-3, the margin included) marked in a
+        [nworld, ngeom] table on device (:func:`contact_table`)."""
+        table = contact_table(self._contact_geom, self._contact_world, self._contact_dist, self._nacon[0],
+                              self.nworld, self.mjm.ngeom)
+        return table[:, geom_ids]
 
     def randomize(self, mask: torch.Tensor, **fields: torch.Tensor):
         """Write per-world model fields for the worlds in ``mask``: ``name=value`` with value of the
