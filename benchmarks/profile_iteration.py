@@ -1,7 +1,8 @@
 """Where a SigLoMa training iteration spends its time, on the device that runs it.
 
 For each region (an env step with the transforms, the policy forward, one collector step with
-its partial reset, collection of one batch without resets, the PPO update of one batch) it prints wall-clock per call, the GPU kernel time inside it, the
+its partial reset, collection of one batch without resets, GAE of one batch, the PPO update of
+one batch, GAE included) it prints wall-clock per call, the GPU kernel time inside it, the
 GPU's busy share (kernel time / wall: far below 100 % means the region waits on launches and
 Python, not on arithmetic), kernel launches per call, and the top ops by time. Run on a GPU:
 
@@ -111,6 +112,10 @@ def main(argv=None):
     def update():
         ppo._update(rollout["batch"].clone())
 
+    def gae():  # the part of the update before its minibatches (eager, also with the update graph)
+        with torch.no_grad():
+            ppo.gae(rollout["batch"].clone())
+
     def warm_update():  # algo.cudagraph_update: the eager warm-up, then the capture and its first replay
         for _ in range(ppo.update_graph.warmup + 1):
             update()
@@ -125,7 +130,8 @@ def main(argv=None):
         collector_step()
     regions = [("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
                ("collector step, resets", collector_step, 10),
-               (f"rollout of {algo.steps_per_env} steps", collect, 2), ("PPO update (one batch)", update, 2)]
+               (f"rollout of {algo.steps_per_env} steps", collect, 2), ("GAE (one batch)", gae, 3),
+               ("PPO update (one batch)", update, 2)]
     if algo.cudagraph_update:  # the label says whether the graph was captured (known after the rollout)
         regions[-1] = (None, update, 2)
     if algo.cudagraph_rollout:
