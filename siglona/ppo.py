@@ -492,8 +492,8 @@ class PPO:
                     torch.cuda.synchronize(self.device)
                 t_collect = time.perf_counter()
                 train_logs = self._update(batch)
-                if cfg.cudagraph_update:  # a replay returns at once: the iteration ends with its GPU work
-                    torch.cuda.synchronize(self.device)
+                if self.update_graph is not None and self.update_graph.captured:
+                    torch.cuda.synchronize(self.device)  # a replay returns at once: the iteration ends with its GPU work
                 if self.world_size > 1 and hasattr(getattr(self.env, "base_env", self.env), "sync_distributed"):
                     getattr(self.env, "base_env", self.env).sync_distributed()
                 self.iteration += 1

@@ -207,3 +207,18 @@ def test_update_replays_equal_the_eager_steps(tmp_path, amp):  # pragma: no cove
         assert graphed.lr == pytest.approx(eager.lr, rel=1e-5)
         assert graphed.update_graph.captured == (it >= 2), it
     assert not eager.update_graph.captured
+
+
+def test_train_runs_the_graphs_steps_and_logs_the_device_rate(monkeypatch, tmp_path):
+    """PPO.train with algo.cudagraph_update (its eager form on the CPU): three iterations update the
+    weights through UpdateGraph, and the logged learning rate is the rate tensor's value."""
+    env = PointMass(n=16)
+    _, b = _twins(monkeypatch, tmp_path, env, kl_adaptive=True, max_iterations=3)
+    ran = []
+    run = b.update_graph.run
+    monkeypatch.setattr(b.update_graph, "run", lambda data: ran.append(data.shape) or run(data))
+    before = [p.detach().clone() for p in b.loss.parameters()]
+    logs = b.train()
+    assert len(ran) == 3 and b.update_graph.updates == 3 and b.iteration == 3
+    assert any(not torch.equal(x, y.detach()) for x, y in zip(before, b.loss.parameters()))
+    assert logs["lr"] == pytest.approx(float(b._lr_t)) and logs["lr"] != BASE["lr"]
