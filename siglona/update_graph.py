@@ -26,14 +26,16 @@ once and from then on runs each update as one replay:
   Any failure gives one warning that names the first error, and the updates go on eagerly with
   the same steps.
 
+On an H100 at 8192 worlds, with the graphed collection and the opt-in compile options, it made
+the update 93 % GPU busy and the PPO iteration 2.06x faster (4.69e5 env-steps/s; thirty-eighth
+session, README).
+
 It needs the compiled loss (``algo.compile`` true or null, in torch.compile's ``default`` mode:
 the loss's CUDA graph is this one): eagerly, TorchRL's loss checks the entropy for ``inf`` on
 the host. ``algo.amp=bf16`` runs the loss under autocast without its cache of cast weights.
 """
 
 from __future__ import annotations
-
-import warnings
 
 import torch
 from tensordict import TensorDictBase
