@@ -114,7 +114,7 @@ def main(argv=None):
 
     def gae():  # the part of the update before its minibatches (eager, also with the update graph)
         with torch.no_grad():
-            ppo.gae(rollout["batch"].clone())
+            ppo._advantages(rollout["batch"].clone())
 
     def warm_update():  # algo.cudagraph_update: the eager warm-up, then the capture and its first replay
         for _ in range(ppo.update_graph.warmup + 1):

@@ -118,6 +118,23 @@ def load_checkpoint(path: str | Path, map_location=None) -> dict:
     return torch.load(path, map_location=map_location, weights_only=True)
 
 
+def gae_recursion(gamma: float, lmbda: float, value: torch.Tensor, next_value: torch.Tensor,
+                  reward: torch.Tensor, done: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
+    """Generalised advantage estimates of rows ``[*B, T, 1]`` (time second to last), backwards over
+    the ``T`` steps: ``delta_t = r_t + gamma (1 - terminated_t) V(s'_t) - V(s_t)`` and ``A_t = delta_t
+    + gamma lmbda (1 - done_t) A_{t+1}``, so a time-out (done, not terminated) bootstraps from the
+    next state's value and no advantage crosses an episode end (TorchRL's GAE, written without the
+    data-dependent splits of its vectorised form: no host read)."""
+    not_term = (~terminated).to(value.dtype)
+    not_done = (~done).to(value.dtype)
+    delta = reward + gamma * not_term * next_value - value
+    steps, acc = [], torch.zeros_like(delta[..., 0, :])
+    for t in range(delta.shape[-2] - 1, -1, -1):
+        acc = delta[..., t, :] + gamma * lmbda * not_done[..., t, :] * acc
+        steps.append(acc)
+    return torch.stack(steps[::-1], dim=-2)
+
+
 class PPO:
     """PPO on a batched TorchRL env.
 
@@ -162,6 +179,7 @@ class PPO:
         if isinstance(getattr(self.loss, "clip_value", None), torch.Tensor):
             delattr(self.loss, "clip_value")  # the buffer
             self.loss.clip_value = float(cfg.clip_value)
+        # TorchRL's GAE module: its keys, and the advantages of a recurrent critic (see _advantages)
         self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False,
                        deactivate_vmap=self.recurrent)
         self.rollout_policy = getattr(parts, "rollout_policy", None) or self.actor
@@ -397,6 +415,31 @@ class PPO:
         keys = [k for k in self.loss.in_keys if not (isinstance(k, tuple) and k[0] == "next")]
         return list(dict.fromkeys(keys + [tk.advantage, tk.value_target, tk.value]))
 
+    def _advantages(self, batch: TensorDictBase) -> None:
+        """GAE over ``batch`` [num_envs, T]: writes the state values of the steps and of the next
+        steps, the advantages and the value targets. A feed-forward critic runs on the steps and
+        on the next steps in two calls, and the recursion runs backwards over the T steps
+        (:func:`gae_recursion`), all without a host read. TorchRL's GAE module first stacks both
+        halves into one copy of every critic input (2.6 ms of an update at 8192 worlds on an H100,
+        thirty-eighth session) and vmaps the critic over it; it reads the next observations for
+        NaN on the host, and its vectorised recursion splits the rows at episode ends with
+        data-dependent shapes (five host reads). Same values as the module (a test). A recurrent
+        critic goes through the module, which marks the next steps' sequence starts."""
+        if self.recurrent:
+            self.gae(batch)
+            return
+        keys = self.gae.tensor_keys
+        in_keys = self.critic.in_keys
+        value = self.critic(batch.select(*in_keys))[keys.value]
+        next_value = self.critic(batch["next"].select(*in_keys))[keys.value]
+        nxt = batch["next"]
+        advantage = gae_recursion(self.cfg.gamma, self.cfg.lmbda, value, next_value, nxt[keys.reward],
+                                  nxt[keys.done], nxt[keys.terminated])
+        batch.set(keys.value, value)
+        batch.set(("next", keys.value), next_value)
+        batch.set(keys.advantage, advantage)
+        batch.set(keys.value_target, advantage + value)
+
     def _sgd_step(self, mb: TensorDictBase, sums: dict) -> None:
         """One minibatch: loss and gradients, the gradients' all-reduce (distributed), their clip,
         Adam's step, the KL-adaptive learning rate; adds the logged values to ``sums``."""
@@ -421,7 +464,7 @@ class PPO:
         cfg = self.cfg
         self._train_mode(False)
         with torch.no_grad(), self._recurrent_mode():
-            self.gae(batch)
+            self._advantages(batch)
         self._train_mode(True)
         data = batch if self.recurrent else batch.reshape(-1)
         data = data.select(*self._minibatch_keys(), strict=False)

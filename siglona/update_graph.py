@@ -17,9 +17,10 @@ once and from then on runs each update as one replay:
 * **Learning rate on the GPU.** Adam's learning rate is a one-element CUDA tensor (fused Adam
   reads it on the device), and the KL-adaptive rule (``algo.kl_adaptive``) changes it there with
   ``torch.where``: the eager update reads the KL on the host once per minibatch instead.
-* **What runs outside.** GAE (TorchRL's, which checks the next observations for NaN on the host)
-  and the observation statistics' update stay eager, before and after the replay; the batch's
-  minibatch keys are copied into the graph's static input first.
+* **What runs outside.** GAE (:meth:`siglona.ppo.PPO._advantages`, free of host reads since the
+  thirty-eighth session, so it could join the graph) and the observation statistics' update stay
+  eager, before and after the replay; the batch's minibatch keys are copied into the graph's
+  static input first.
 * **Warm-up and fallback.** The first ``warmup`` updates run eagerly (torch.compile compiles the
   loss in the first; Adam creates its state); the last runs on the capture's stream under torch's
   sync debug mode, so an op that waits for the GPU is named before a capture would fail on it.

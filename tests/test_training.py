@@ -512,6 +512,70 @@ def test_compiled_recurrent_loss_gives_the_eager_update():
             progress=False)
 
 
+def test_gae_recursion_matches_a_float64_reference():
+    """gae_recursion against the textbook backward recursion in float64 NumPy, with episode ends
+    (terminated: no bootstrap) and time-outs (done, not terminated: bootstrap) inside the rows."""
+    import numpy as np
+
+    from siglona.ppo import gae_recursion
+
+    rng = np.random.default_rng(0)
+    n, t, gamma, lmbda = 6, 9, 0.97, 0.9
+    v, v1, r = (rng.normal(size=(n, t, 1)) for _ in range(3))
+    done = rng.random((n, t, 1)) < 0.25
+    term = done & (rng.random((n, t, 1)) < 0.5)
+    assert (done & ~term).any() and term.any()
+    expect = np.zeros((n, t, 1))
+    for i in range(n):
+        acc = 0.0
+        for k in reversed(range(t)):
+            delta = r[i, k, 0] + gamma * (not term[i, k, 0]) * v1[i, k, 0] - v[i, k, 0]
+            acc = delta + gamma * lmbda * (not done[i, k, 0]) * acc
+            expect[i, k, 0] = acc
+    got = gae_recursion(gamma, lmbda, *(torch.from_numpy(x).float() for x in (v, v1, r)),
+                        torch.from_numpy(done), torch.from_numpy(term))
+    np.testing.assert_allclose(got.numpy(), expect, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("encoder", ["tcn", "mlp", "gru"])
+def test_advantages_equal_torchrls_gae_module(encoder):
+    """PPO._advantages (a feed-forward critic in two calls, TorchRL's vectorised GAE recursion)
+    gives what TorchRL's GAE module gives on a rollout with episode ends inside the rows: the
+    values of the steps and next steps, the advantages and the value targets; the recurrent
+    critic goes through the module itself."""
+    from torchrl.objectives.value import GAE
+
+    from siglona.hostsync import HostReads
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    extra = {"gru": {"hidden_size": 16}} if encoder == "gru" else {}
+    parts = _policy(encoder, n=8, **extra)
+    env = _env_for(parts, 8)
+    with torch.no_grad():
+        batch = env.rollout(12, parts.rollout_policy, break_when_any_done=False)
+    assert batch["next", "done"].any() and not batch["next", "done"].all()
+    term = batch["next", "terminated"].clone()
+    term[:, ::3] = False  # some episode ends become time-outs (done, not terminated): bootstrapped
+    batch["next", "terminated"] = term
+    assert (batch["next", "done"] & ~term).any() and term.any()
+    ppo = PPO(env, parts, PPOConfig(steps_per_env=12, gamma=0.97, lmbda=0.9), run_dir="/tmp/siglona_test_gae",
+              progress=False)
+    ref = GAE(gamma=0.97, lmbda=0.9, value_network=parts.critic, average_gae=False, deactivate_vmap=ppo.recurrent)
+    ppo._train_mode(False)
+    ours, theirs = batch.clone(), batch.clone()
+    with torch.no_grad(), ppo._recurrent_mode():
+        with HostReads() as reads:
+            ppo._advantages(ours)
+        ref(theirs)
+    if encoder != "gru":  # TorchRL's module checks the next observations for NaN on the host
+        assert reads.found == [], reads.report()
+    for key in ("state_value", ("next", "state_value"), "advantage", "value_target"):
+        torch.testing.assert_close(ours[key], theirs[key], rtol=1e-5, atol=1e-6, msg=str(key))
+    assert ours["advantage"].abs().max() > 1e-3
+    assert set(ours.keys(True, True)) == set(theirs.keys(True, True))  # no critic intermediates left behind
+
+
 @pytest.mark.parametrize("encoder", ["tcn", "gru"])
 def test_replay_buffer_keeps_only_what_the_loss_reads(encoder):
     """The update stores only the loss's inputs in the replay buffer (no next-step observations,
