@@ -1,5 +1,6 @@
-"""PPO with TorchRL pieces: ``Collector``, ``GAE``, ``ClipPPOLoss`` and a replay buffer sampled
-without replacement. The whole algorithm is :meth:`PPO.train`; every hyper-parameter comes from
+"""PPO with TorchRL pieces: ``Collector``, ``ClipPPOLoss`` and a replay buffer sampled without
+replacement; GAE as TorchRL's module computes it (for a feed-forward critic written without host
+reads, :meth:`PPO._advantages`). The whole algorithm is :meth:`PPO.train`; every hyper-parameter comes from
 the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``).
 """
 
