@@ -70,10 +70,10 @@ class PPOConfig:
     # once as one CUDA graph and replayed (siglona.graphed.GraphedCollector); needs CUDA and
     # env.sync_free_reset=true; the first two batches run eagerly
     cudagraph_rollout: bool = False
-    # every epoch and minibatch of the update (after GAE) captured once as one CUDA graph and
-    # replayed (siglona.update_graph.UpdateGraph): minibatch order drawn on the GPU, the learning
-    # rate a GPU tensor; needs CUDA and the compiled loss (torch.compile's default mode then); the
-    # first two updates run eagerly
+    # the update (GAE and every epoch and minibatch) captured once as one CUDA graph and replayed
+    # (siglona.update_graph.UpdateGraph): minibatch order drawn on the GPU, the learning rate a GPU
+    # tensor; needs CUDA and the compiled loss (torch.compile's default mode then); the first two
+    # updates run eagerly
     cudagraph_update: bool = False
     # mixed precision of the update: None (float32; TF32 products per matmul_precision) or "bf16"
     # (the loss's forward under torch.autocast(bfloat16); parameters, Adam, GAE and collection stay
@@ -464,15 +464,16 @@ class PPO:
         (train mode) and off in collection and GAE; the observation statistics are updated after
         the epochs, so the first epoch's ratio starts at 1 up to the dropout's perturbation."""
         cfg = self.cfg
-        self._train_mode(False)
-        with torch.no_grad(), self._recurrent_mode():
-            self._advantages(batch)
-        self._train_mode(True)
-        data = batch if self.recurrent else batch.reshape(-1)
-        data = data.select(*self._minibatch_keys(), strict=False)
-        if self.update_graph is not None:
-            sums, count = self.update_graph.run(data)
+        collected = batch
+        if self.update_graph is not None:  # GAE and the minibatches, as one replay once captured
+            sums, count, batch = self.update_graph.run(batch)
         else:
+            self._train_mode(False)
+            with torch.no_grad(), self._recurrent_mode():
+                self._advantages(batch)
+            self._train_mode(True)
+            data = batch if self.recurrent else batch.reshape(-1)
+            data = data.select(*self._minibatch_keys(), strict=False)
             self.buffer.empty()
             self.buffer.extend(data)
             sums, count = {}, 0
@@ -481,7 +482,7 @@ class PPO:
                     self._sgd_step(self.buffer.sample(), sums)
                     count += 1
         if self.normalizer is not None:
-            self.normalizer.update(batch)
+            self.normalizer.update(collected)
         self._train_mode(False)
         logs = {k: v / max(count, 1) for k, v in sums.items()}
         logs["advantage_std"] = batch["advantage"].std()

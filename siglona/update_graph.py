@@ -6,7 +6,7 @@ iteration on a GPU, and it waits on the host: in the thirty-eighth session's pro
 of kernels (39 % busy). Every minibatch is a sample from the replay buffer, the compiled loss and
 its backward, the gradient clip, Adam's step and a few reductions for the logs, each dispatched
 from Python. ``UpdateGraph`` records all epochs and minibatches of one update as one CUDA graph
-once and from then on runs each update as one replay:
+once (GAE included) and from then on runs each update as one replay:
 
 * **Minibatch order.** A graph cannot run TorchRL's Python sampler, so each epoch draws its own
   permutation on the GPU inside the graph (:func:`permutations`: a sort of float64 uniform draws,
@@ -17,10 +17,10 @@ once and from then on runs each update as one replay:
 * **Learning rate on the GPU.** Adam's learning rate is a one-element CUDA tensor (fused Adam
   reads it on the device), and the KL-adaptive rule (``algo.kl_adaptive``) changes it there with
   ``torch.where``: the eager update reads the KL on the host once per minibatch instead.
-* **What runs outside.** GAE (:meth:`siglona.ppo.PPO._advantages`, free of host reads since the
-  thirty-eighth session, so it could join the graph) and the observation statistics' update stay
-  eager, before and after the replay; the batch's minibatch keys are copied into the graph's
-  static input first.
+* **GAE inside.** The graph starts from the batch: GAE (:meth:`siglona.ppo.PPO._advantages`,
+  free of host reads) runs in it too, on a static copy of the keys that GAE and the minibatches
+  read (:meth:`UpdateGraph.input_keys`), into which each batch is copied first. The observation
+  statistics' update stays eager, after the replay.
 * **Warm-up and fallback.** The first ``warmup`` updates run eagerly (torch.compile compiles the
   loss in the first; Adam creates its state); the last runs on the capture's stream under torch's
   sync debug mode, so an op that waits for the GPU is named before a capture would fail on it.
@@ -53,7 +53,7 @@ def permutations(epochs: int, n: int, device) -> torch.Tensor:
 
 
 class UpdateGraph:
-    """The epochs x minibatches of one PPO update (after GAE) as one CUDA graph (module docstring).
+    """One PPO update (GAE, then epochs x minibatches) as one CUDA graph (module docstring).
 
     Args:
         ppo: the :class:`siglona.ppo.PPO` whose steps it runs; its optimiser must hold its learning
@@ -82,8 +82,20 @@ class UpdateGraph:
     def minibatches(self, n: int) -> int:
         return n // self.ppo.minibatch
 
-    def steps(self, data: TensorDictBase, perms: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every epoch's minibatches of ``data`` (``[n]``) in the order of ``perms``
+    def input_keys(self) -> list:
+        """What the update reads of a batch: the critic's inputs at the steps and the next steps,
+        the reward and episode ends, and the minibatch keys that GAE does not write."""
+        ppo = self.ppo
+        tk = ppo.gae.tensor_keys
+        written = {tk.advantage, tk.value_target, tk.value}
+        critic = list(ppo.critic.in_keys)
+        nxt = [("next", *(k if isinstance(k, tuple) else (k,))) for k in critic]
+        ends = [("next", tk.reward), ("next", tk.done), ("next", tk.terminated)]
+        rest = [k for k in ppo._minibatch_keys() if k not in written]
+        return list(dict.fromkeys(critic + nxt + ends + rest))
+
+    def sgd_steps(self, data: TensorDictBase, perms: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every epoch's minibatches of ``data`` (``[n]``, after GAE) in the order of ``perms``
         (``[epochs, n]``), each one :meth:`PPO._sgd_step`; returns the sums of the logged values
         over the minibatches."""
         m, sums = self.ppo.minibatch, {}
@@ -92,10 +104,22 @@ class UpdateGraph:
                 self.ppo._sgd_step(data[perms[e, i * m:(i + 1) * m]], sums)
         return sums
 
-    def _eager(self, data: TensorDictBase) -> dict[str, torch.Tensor]:
-        perms = permutations(self.ppo.cfg.epochs, data.shape[0], self.device)
-        self.last_permutations = perms
-        return self.steps(data, perms)
+    def steps(self, batch: TensorDictBase) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """One update of ``batch`` ([num_envs, T]): GAE into it (networks in eval mode), then the
+        minibatch steps (train mode) in the order of one :func:`permutations` draw per epoch;
+        returns the sums and the permutations."""
+        ppo = self.ppo
+        ppo._train_mode(False)
+        with torch.no_grad():
+            ppo._advantages(batch)
+        ppo._train_mode(True)
+        data = batch.reshape(-1).select(*ppo._minibatch_keys(), strict=False)
+        perms = permutations(ppo.cfg.epochs, data.shape[0], self.device)
+        return self.sgd_steps(data, perms), perms
+
+    def _eager(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        sums, self.last_permutations = self.steps(batch)
+        return sums
 
     # -- the graph ----------------------------------------------------------------------------
     def _side_stream(self):
@@ -103,11 +127,11 @@ class UpdateGraph:
             self._side = torch.cuda.Stream(self.device)
         return self._side
 
-    def _last_warm_up(self, data: TensorDictBase):
+    def _last_warm_up(self, batch: TensorDictBase):
         side, current = self._side_stream(), torch.cuda.current_stream(self.device)
         side.wait_stream(current)
         with sync_debug(self.device) as syncs, torch.cuda.stream(side):
-            sums = self._eager(data)
+            sums = self._eager(batch)
         current.wait_stream(side)
         return sums, list(dict.fromkeys(syncs))
 
@@ -115,16 +139,15 @@ class UpdateGraph:
         for group in self.ppo.optim.param_groups:
             group["capturable"] = on
 
-    def _capture(self, data: TensorDictBase):
-        self._static = data.clone()
+    def _capture(self, batch: TensorDictBase):
+        self._static = self._inputs(batch).clone()
         g = torch.cuda.CUDAGraph()
         side, current = self._side_stream(), torch.cuda.current_stream(self.device)
         side.wait_stream(current)
         self._capturable(True)  # Adam refuses a capture otherwise; its fused step is the same
         try:
             with torch.cuda.graph(g, stream=side):
-                perms = permutations(self.ppo.cfg.epochs, data.shape[0], self.device)
-                sums = self.steps(self._static, perms)
+                sums, perms = self.steps(self._static)
         except BaseException:
             torch.cuda.set_stream(current)  # torch.cuda.graph does not leave it when capture_end raises
             self._capturable(False)
@@ -135,47 +158,54 @@ class UpdateGraph:
         current.wait_stream(side)
         self._graph, self._sums, self.last_permutations = g, sums, perms
 
-    def _copy_in(self, data: TensorDictBase):
-        a, b = set(data.keys(True, True)), set(self._static.keys(True, True))
-        if a != b or data.shape != self._static.shape:
-            raise RuntimeError(f"algo.cudagraph_update: the minibatch keys or the batch size changed since "
-                               f"the capture (new {sorted(map(str, a - b))}, gone {sorted(map(str, b - a))}, "
-                               f"size {tuple(data.shape)} against {tuple(self._static.shape)})")
-        self._static.update_(data)
+    def _inputs(self, batch: TensorDictBase) -> TensorDictBase:
+        keys = self.input_keys()
+        have = set(batch.keys(True, True))
+        missing = [k for k in keys if k not in have]
+        if missing:
+            raise KeyError(f"algo.cudagraph_update: the batch lacks {sorted(map(str, missing))}, which the update reads")
+        return batch.select(*keys)
 
-    def run(self, data: TensorDictBase) -> tuple[dict[str, torch.Tensor], int]:
-        """One update on ``data`` (the flat minibatch keys of a batch after GAE): eager for the
-        warm-up, then captured once and replayed. Returns the sums of the logged values and the
-        number of minibatch steps; the sums of a replay live in the graph's memory (the next
-        replay overwrites them)."""
-        count = self.ppo.cfg.epochs * self.minibatches(data.shape[0])
+    def _copy_in(self, batch: TensorDictBase):
+        if batch.shape != self._static.shape:
+            raise RuntimeError(f"algo.cudagraph_update: the batch size changed since the capture "
+                               f"({tuple(batch.shape)} against {tuple(self._static.shape)})")
+        self._static.update_(self._inputs(batch))
+
+    def run(self, batch: TensorDictBase) -> tuple[dict[str, torch.Tensor], int, TensorDictBase]:
+        """One update of ``batch`` ([num_envs, T], as collected): GAE and the minibatch steps,
+        eager for the warm-up, then captured once and replayed. Returns the sums of the logged
+        values, the number of minibatch steps and the batch with GAE's outputs (``batch`` itself
+        when eager; the graph's static copy of its inputs when replayed: the next replay
+        overwrites it, and the sums, which live in the graph's memory too)."""
+        count = self.ppo.cfg.epochs * self.minibatches(batch.numel())
         if self._graph is not None:
-            self._copy_in(data)
+            self._copy_in(batch)
             self._graph.replay()
             self.updates += 1
-            return self._sums, count
+            return self._sums, count, self._static
         if not self.graph_enabled:
             self.updates += 1
-            return self._eager(data), count
+            return self._eager(batch), count, batch
         if self.updates < self.warmup:
             self.updates += 1
             if self.updates < self.warmup:
-                return self._eager(data), count
-            sums, syncs = self._last_warm_up(data)
+                return self._eager(batch), count, batch
+            sums, syncs = self._last_warm_up(batch)
             if syncs:
                 more = f"; {len(syncs) - 1} more: {'; '.join(syncs[1:])}" if len(syncs) > 1 else ""
                 self._give_up(RuntimeError(f"ops of the update wait for the GPU (torch's sync debug mode), "
                                            f"at {syncs[0]}{more}"[:900]))
-            return sums, count
+            return sums, count, batch
         try:
-            self._capture(data)
+            self._capture(batch)
         except Exception as err:  # noqa: BLE001 - any capture failure: say it, then update eagerly
             self._give_up(err)
             self.updates += 1
-            return self._eager(data), count
+            return self._eager(batch), count, batch
         self._graph.replay()
         self.updates += 1
-        return self._sums, count
+        return self._sums, count, self._static
 
     def _give_up(self, err: Exception):
         warn_fallback("algo.cudagraph_update: the update", "updating eagerly", err)

@@ -92,10 +92,11 @@ def test_steps_with_the_buffers_minibatches_give_the_buffers_update(monkeypatch,
 
 
 def test_steps_read_nothing_on_the_host(monkeypatch, tmp_path):
-    """The graph's steps (sampling, loss, backward, clip, Adam, the KL rule, the sums) read no device
-    value on the host, found at the dispatcher on the CPU (siglona.hostsync): the only reads are
-    inside Adam's step, whose CPU form keeps its step counters (and reads a tensor rate) on the
-    host; fused Adam keeps both on the GPU. The eager update reads the KL once per minibatch."""
+    """The graph's update (GAE, sampling, loss, backward, clip, Adam, the KL rule, the sums) reads
+    no device value on the host, found at the dispatcher on the CPU (siglona.hostsync): the only
+    reads are inside Adam's step, whose CPU form keeps its step counters (and reads a tensor rate)
+    on the host; fused Adam keeps both on the GPU. The eager update reads the KL once per
+    minibatch."""
     import inspect
 
     from siglona.hostsync import HostReads
@@ -105,20 +106,36 @@ def test_steps_read_nothing_on_the_host(monkeypatch, tmp_path):
     batch = _batch(env, b.actor)
     for ppo in (a, b):
         ppo._update(batch.clone())  # Adam's state exists from here on
-    with torch.no_grad():
-        b.gae(batch)
-    data = batch.reshape(-1).select(*b._minibatch_keys(), strict=False)
     src, first = inspect.getsourcelines(PPO._sgd_step)
     step_line = f"ppo.py:{first + next(i for i, line in enumerate(src) if 'self.optim.step()' in line)} (_sgd_step)"
-    perms = permutations(3, 256, "cpu")
-    found = {}
-    for name, ppo in (("eager", a), ("graph", b)):
-        with HostReads() as reads:
-            UpdateGraph.steps(types.SimpleNamespace(ppo=ppo, minibatches=b.update_graph.minibatches), data, perms)
-        found[name] = [r.where.split(" <- ")[0] for r in reads.found]
-    assert found["graph"] and all(w.endswith(step_line) for w in found["graph"]), found["graph"]
-    kl_reads = [w for w in found["eager"] if not w.endswith(step_line)]
+    with HostReads() as reads:
+        b.update_graph.steps(batch.clone())
+    graph = [r.where.split(" <- ")[0] for r in reads.found]
+    assert graph and all(w.endswith(step_line) for w in graph), graph
+    data = batch.clone()
+    with torch.no_grad():
+        a._advantages(data)
+    data = data.reshape(-1).select(*a._minibatch_keys(), strict=False)
+    with HostReads() as reads:
+        UpdateGraph.sgd_steps(types.SimpleNamespace(ppo=a, minibatches=b.update_graph.minibatches), data,
+                              permutations(3, 256, "cpu"))
+    kl_reads = [r.where.split(" <- ")[0] for r in reads.found if not r.where.split(" <- ")[0].endswith(step_line)]
     assert len(kl_reads) == 6 and all("(_adapt_lr)" in w for w in kl_reads), kl_reads  # 3 epochs x 2 minibatches
+
+
+def test_the_graphs_inputs_are_what_the_update_reads(monkeypatch, tmp_path):
+    """The static input of the graph holds the critic's inputs at the steps and next steps, the
+    rewards and episode ends and the minibatch keys, not GAE's outputs; a batch without one of
+    them is refused by name."""
+    env = PointMass(n=8)
+    _, b = _twins(monkeypatch, tmp_path, env)
+    keys = b.update_graph.input_keys()
+    assert {"critic_obs", ("next", "critic_obs"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+            "policy_obs", "action", "action_log_prob"} <= set(keys)
+    assert not {"advantage", "value_target", "state_value"} & set(keys)
+    batch = _batch(env, b.actor).exclude(("next", "reward"))
+    with pytest.raises(KeyError, match="reward"):
+        b.update_graph._inputs(batch)
 
 
 def test_kl_rule_on_the_device_is_the_host_rule(monkeypatch, tmp_path):
