@@ -88,9 +88,12 @@ class UpdateGraph:
         ppo = self.ppo
         tk = ppo.gae.tensor_keys
         written = {tk.advantage, tk.value_target, tk.value}
+        def after(key):  # the key in the batch's "next" sub-tensordict
+            return ("next", *(key if isinstance(key, tuple) else (key,)))
+
         critic = list(ppo.critic.in_keys)
-        nxt = [("next", *(k if isinstance(k, tuple) else (k,))) for k in critic]
-        ends = [("next", tk.reward), ("next", tk.done), ("next", tk.terminated)]
+        nxt = [after(k) for k in critic]
+        ends = [after(tk.reward), after(tk.done), after(tk.terminated)]
         rest = [k for k in ppo._minibatch_keys() if k not in written]
         return list(dict.fromkeys(critic + nxt + ends + rest))
 
