@@ -12,8 +12,9 @@ once (GAE included) and from then on runs each update as one replay:
   permutation on the GPU inside the graph (:func:`permutations`: a sort of float64 uniform draws,
   which ties with a negligible chance) and the minibatches are its consecutive slices, the rest
   of the batch dropped as the replay buffer's ``drop_last`` does. The steps themselves are PPO's
-  own (:meth:`siglona.ppo.PPO._sgd_step`); :meth:`UpdateGraph.steps` run with the minibatch
-  indices of the replay buffer gives its update exactly (``tests/test_update_graph.py``).
+  own (:meth:`siglona.ppo.PPO._sgd_step`); given the minibatch indices that the replay buffer
+  drew, the graph's update gives the buffer's to the round-off of the rate tensor
+  (``tests/test_update_graph.py``).
 * **Learning rate on the GPU.** Adam's learning rate is a one-element CUDA tensor (fused Adam
   reads it on the device), and the KL-adaptive rule (``algo.kl_adaptive``) changes it there with
   ``torch.where``: the eager update reads the KL on the host once per minibatch instead.
@@ -29,7 +30,7 @@ once (GAE included) and from then on runs each update as one replay:
 
 On an H100 at 8192 worlds, with the graphed collection and the opt-in compile options, it made
 the update 93 % GPU busy and the PPO iteration 2.06x faster (4.69e5 env-steps/s; thirty-eighth
-session, README).
+session, README; GAE still ran eagerly then, through TorchRL's module).
 
 It needs the compiled loss (``algo.compile`` true or null, in torch.compile's ``default`` mode:
 the loss's CUDA graph is this one): eagerly, TorchRL's loss checks the entropy for ``inf`` on
