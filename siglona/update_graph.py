@@ -77,6 +77,7 @@ class UpdateGraph:
         self._static: TensorDictBase | None = None
         self._sums: dict[str, torch.Tensor] | None = None
         self._side = None
+        self._keys: list | None = None  # input_keys(), once
         self.last_permutations: torch.Tensor | None = None  # the minibatch order of the last update
 
     # -- the steps ----------------------------------------------------------------------------
@@ -163,12 +164,13 @@ class UpdateGraph:
         self._graph, self._sums, self.last_permutations = g, sums, perms
 
     def _inputs(self, batch: TensorDictBase) -> TensorDictBase:
-        keys = self.input_keys()
+        if self._keys is None:  # fixed by the networks and the loss
+            self._keys = self.input_keys()
         have = set(batch.keys(True, True))
-        missing = [k for k in keys if k not in have]
+        missing = [k for k in self._keys if k not in have]
         if missing:
             raise KeyError(f"algo.cudagraph_update: the batch lacks {sorted(map(str, missing))}, which the update reads")
-        return batch.select(*keys)
+        return batch.select(*self._keys)
 
     def _copy_in(self, batch: TensorDictBase):
         if batch.shape != self._static.shape:

@@ -18,21 +18,17 @@ BASE = dict(steps_per_env=8, num_minibatches=2, epochs=3, lr=1e-2, entropy_coeff
             lr_min=2e-3, lr_max=2e-2)
 
 
-def _twins(monkeypatch, tmp_path, env, device="cpu", **extra):
-    """A PPO of the replay buffer and one of algo.cudagraph_update with the same weights. On the
-    CPU the second is built with the option's device check skipped: the same steps, no graph."""
+def _twins(monkeypatch, tmp_path, env, **extra):
+    """A PPO of the replay buffer and one of algo.cudagraph_update with the same weights, on the
+    CPU: the second is built with the option's device check skipped (the same steps, no graph)."""
     torch.manual_seed(0)
     spec = dict(observation_spec=env.observation_spec)
     parts_a = build_policy(FLAT_POLICY, env.action_spec, **spec)
     parts_b = build_policy(FLAT_POLICY, env.action_spec, **spec)
     parts_b.actor.load_state_dict(parts_a.actor.state_dict())
     parts_b.critic.load_state_dict(parts_a.critic.state_dict())
-    if device != "cpu":
-        for parts in (parts_a, parts_b):
-            parts.actor.to(device), parts.critic.to(device)
     a = PPO(env, parts_a, PPOConfig(**BASE, **extra), run_dir=tmp_path / "a", progress=False)
-    if device == "cpu":
-        monkeypatch.setattr(PPO, "_check_update_graph", lambda self, cuda: None)
+    monkeypatch.setattr(PPO, "_check_update_graph", lambda self, cuda: None)
     b = PPO(env, parts_b, PPOConfig(**BASE, **extra, cudagraph_update=True), run_dir=tmp_path / "b",
             progress=False)
     return a, b

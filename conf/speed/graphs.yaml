@@ -3,8 +3,8 @@
 # The task's reset and controller step and the noise, blind-spot and history transforms compiled,
 # partial resets without host reads, and both CUDA graphs: the collection of a batch
 # (algo.cudagraph_rollout, siglona/graphed.py) and the update (algo.cudagraph_update,
-# siglona/update_graph.py). H100, 8192 worlds, thirty-eighth session: 2.89x the PPO iteration of
-# the defaults (4.69e5 against 1.62e5 env-steps/s, README). CUDA only; not for Enc-GRU (recurrent).
+# siglona/update_graph.py). H100, 8192 worlds, thirty-eighth session, commit 8f8c448: 2.89x the PPO
+# iteration of the defaults (4.69e5 against 1.62e5 env-steps/s, README). CUDA only; not for Enc-GRU.
 task:
   compile_reset: true
   compile_controller: true

@@ -384,7 +384,7 @@ class LocoManipEnv(BatchedEnv):
         R_wc, t_wc = T_wc[:, :3, :3], T_wc[:, :3, 3]
         R_cw = R_wc.transpose(-1, -2)
         M = small_matmul(R_cw, self.obj_rot)                      # object -> camera rotation
-        t = (R_cw * (self.obj_pos - t_wc).unsqueeze(-2)).sum(-1)
+        t = rotate_vectors(R_cw, (self.obj_pos - t_wc).unsqueeze(-2)).squeeze(-2)
         pts = self.bank.points[self.obj_idx]
         nrm = self.bank.normals[self.obj_idx]
         # elementwise (rotate_vectors), not a batched GEMM with an inner size of 3
