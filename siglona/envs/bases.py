@@ -20,10 +20,16 @@ from .sim import SimConfig
 
 
 class ControlledGo2:
-    """The Go2 under a low-level controller (see :mod:`siglona.envs.controller`)."""
+    """The Go2 under a low-level controller (see :mod:`siglona.envs.controller`).
+
+    ``reset_forward``: whether :meth:`reset` ends with MuJoCo's forward pass (``Go2.reset``'s
+    ``forward``). The base's read-outs and the controller's history come from ``qpos`` and
+    ``qvel`` only, so a task whose reset observation reads nothing else may turn it off.
+    """
 
     def __init__(self, robot: RobotConfig, sim: SimConfig, randomization: RandomizationConfig,
-                 controller, min_gravity_z: float = -0.5):
+                 controller, min_gravity_z: float = -0.5, reset_forward: bool = True):
+        self.reset_forward = bool(reset_forward)
         meta = controller.meta
         proprio = ProprioConfig(**meta["proprio"]) if "proprio" in meta else ProprioConfig()
         action_scale = float(meta.get("action_scale", 0.25))
@@ -51,7 +57,7 @@ class ControlledGo2:
 
     def reset(self, mask, gen, xy, yaw):
         self.noise_gen = gen
-        self.go2.reset(mask, gen, origin_xy=xy, yaw=yaw)
+        self.go2.reset(mask, gen, origin_xy=xy, yaw=yaw, forward=self.reset_forward)
         u = None
         if self.proprio.cfg.noise and gen is not None:  # the first frame's observation noise
             u = torch.rand(self.num_envs, PROPRIO_FRAME, device=self.device, generator=gen)

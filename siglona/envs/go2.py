@@ -214,8 +214,18 @@ class Go2:
         return lo + (hi - lo) * torch.rand(shape, device=self.device, generator=gen)
 
     def reset(self, mask: torch.Tensor, gen: torch.Generator, origin_xy: torch.Tensor | None = None,
-              yaw: torch.Tensor | None = None):
-        """Reset the worlds in ``mask`` to a randomised standing state (and resample physics)."""
+              yaw: torch.Tensor | None = None, forward: bool = True):
+        """Reset the worlds in ``mask`` to a randomised standing state (and resample physics).
+
+        ``forward``: run MuJoCo's forward pass over every world afterwards, so that the derived
+        quantities (``xpos``, ``site_xpos``, contacts, ``qacc``, ``actuator_force``) belong to
+        the new state. The next :meth:`apply_action` recomputes all of them from ``qpos``,
+        ``qvel`` and ``ctrl`` (MuJoCo Warp writes the solver's warm start in the integration, not
+        in forward), so a caller whose reset observation reads only the state may pass False:
+        the trajectory is the same, one forward pass (a fifth of a control step's physics at
+        decimation 4) cheaper. Until that step, the derived quantities of the reset worlds are
+        those of their last state.
+        """
         n, dev, ic = self.num_envs, self.device, self.init_cfg
         u_xy = self._rand((n, 2), gen) if ic.xy_range > 0 else None
         if yaw is None:
@@ -224,7 +234,8 @@ class Go2:
         self.randomize(mask, gen)
         self.sim.clear(mask)  # sim.reset in three parts: the standing state's write compiles with it
         self._standing_state(mask, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang)
-        self.sim.forward()
+        if forward:
+            self.sim.forward()
 
     def _rand(self, shape, gen: torch.Generator) -> torch.Tensor:
         return torch.rand(shape, device=self.device, generator=gen)

@@ -117,6 +117,12 @@ class LocoManipConfig:
     # history, the controller, the joint targets; the noise draw and the physics stay eager), with
     # compile_mode. Opt-in: not yet timed on a GPU. A TorchScript controller falls back to eager.
     compile_controller: bool = False
+    # MuJoCo's forward pass over every world after a reset (go2 base). Off: the reset's
+    # observation reads only the Go2's qpos / qvel and the task's torch state, and the next step's
+    # physics recomputes every derived quantity, so the rollout is the same (tests/test_controller.py)
+    # for one forward pass less a step. Turn it on for observation terms that read MuJoCo's derived
+    # quantities (xpos, site_xpos, contacts, sensors) of a reset world.
+    reset_forward: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -142,6 +148,8 @@ class LocoManipConfig:
             raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
         if self.compile_reset not in (True, False):
             raise ValueError(f"task.compile_reset must be true or false, got {self.compile_reset!r}")
+        if self.reset_forward not in (True, False):
+            raise ValueError(f"task.reset_forward must be true or false, got {self.reset_forward!r}")
         if self.compile_controller not in (True, False):
             raise ValueError(f"task.compile_controller must be true or false, got {self.compile_controller!r}")
         if self.compile_mode not in TORCH_COMPILE_MODES:
@@ -179,7 +187,8 @@ class LocoManipEnv(BatchedEnv):
                 from .controller import load_controller
 
                 controller = load_controller(cfg.controller, device=dev, obs_size=cfg.controller_obs_size)
-            self.base = ControlledGo2(cfg.robot, cfg.sim, cfg.randomization, controller, cfg.min_gravity_z)
+            self.base = ControlledGo2(cfg.robot, cfg.sim, cfg.randomization, controller, cfg.min_gravity_z,
+                                      reset_forward=cfg.reset_forward)
             self.dt = self.base.dt
         else:
             self.dt = cfg.robot.timestep * cfg.sim.decimation
