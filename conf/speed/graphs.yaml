@@ -3,8 +3,9 @@
 # The task's reset and controller step and the noise, blind-spot and history transforms compiled,
 # partial resets without host reads, and both CUDA graphs: the collection of a batch
 # (algo.cudagraph_rollout, siglona/graphed.py) and the update (algo.cudagraph_update,
-# siglona/update_graph.py). H100, 8192 worlds, thirty-eighth session, commit 8f8c448: 2.89x the PPO
-# iteration of the defaults (4.69e5 against 1.62e5 env-steps/s, README). CUDA only; not for Enc-GRU.
+# siglona/update_graph.py). 8192 worlds, PPO iteration: H100, thirty-eighth session, commit 8f8c448,
+# 2.89x the defaults (4.69e5 against 1.62e5 env-steps/s); H200, thirty-ninth session, commit
+# 259de74, 5.42e5 (6.11e5 with algo.amp=bf16 added; README). CUDA only; not for Enc-GRU.
 task:
   compile_reset: true
   compile_controller: true
