@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from .config import TORCH_COMPILE_MODES
+from .config import TORCH_COMPILE_MODES, CompiledOrEager
 
 
 @dataclass
@@ -53,8 +53,9 @@ class PPOConfig:
     keep_every: int | None = None
     log_every: int = 1
     print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
-    # torch.compile the loss (forward and backward) of each minibatch; the optimiser step stays
-    # eager so that learning-rate changes do not recompile. compile_mode None: "reduce-overhead"
+    # torch.compile the loss (forward and backward) of each minibatch, and GAE's critic calls (a
+    # feed-forward critic, inductor's default mode); the optimiser step stays eager so that
+    # learning-rate changes do not recompile. compile_mode None: "reduce-overhead"
     # (CUDA graphs) on CUDA, "default" on CPU. A recurrent (gru) policy compiles with the GRU's
     # scan backend (policy.gru.backend=scan), not with pad. compile None (the default): on for
     # CUDA with a non-recurrent policy (1.87x per SigLoMa PPO iteration on an H200), off for a
@@ -214,6 +215,11 @@ class PPO:
             self._loss_fn = torch.compile(self.loss, mode=mode)
             # CUDA-graph trees: each minibatch's forward + backward is one step of the tree
             self._mark_step = mode == "reduce-overhead" and cuda
+            if not self.recurrent:
+                # GAE's two critic calls over the whole batch, in inductor's default mode (fresh
+                # outputs: GAE keeps them); the eager critic's TCN concatenates its taps in
+                # separate kernels (2.1 ms of 5.5 in eager GAE at 8192 worlds, H200)
+                self._critic_value = CompiledOrEager(self._critic_value_eager, "algo.compile", "GAE critic")
         if cfg.amp is not None and self.recurrent:
             raise ValueError("algo.amp does not support recurrent (gru) policies")
         self._amp = cfg.amp == "bf16"
@@ -419,7 +425,7 @@ class PPO:
     def _advantages(self, batch: TensorDictBase) -> None:
         """GAE over ``batch`` [num_envs, T]: writes the state values of the steps and of the next
         steps, the advantages and the value targets. A feed-forward critic runs on the steps and
-        on the next steps in two calls, and the recursion runs backwards over the T steps
+        on the next steps in two calls (compiled with the loss under ``algo.compile``), and the recursion runs backwards over the T steps
         (:func:`gae_recursion`), all without a host read. TorchRL's GAE module first stacks both
         halves into one copy of every critic input and vmaps the critic over it (with its
         recursion's padding most likely the six concatenations of 2.6 ms in an update at 8192
@@ -431,9 +437,8 @@ class PPO:
             self.gae(batch)
             return
         keys = self.gae.tensor_keys
-        in_keys = self.critic.in_keys
-        value = self.critic(batch.select(*in_keys))[keys.value]
-        next_value = self.critic(batch["next"].select(*in_keys))[keys.value]
+        value = self._critic_value(batch)
+        next_value = self._critic_value(batch["next"])
         nxt = batch["next"]
         advantage = gae_recursion(self.cfg.gamma, self.cfg.lmbda, value, next_value, nxt[keys.reward],
                                   nxt[keys.done], nxt[keys.terminated])
@@ -441,6 +446,13 @@ class PPO:
         batch.set(("next", keys.value), next_value)
         batch.set(keys.advantage, advantage)
         batch.set(keys.value_target, advantage + value)
+
+    def _critic_value_eager(self, td: TensorDictBase) -> torch.Tensor:
+        """The critic's state values of ``td`` (its inputs only, so nothing of the critic's
+        intermediates is written back); ``self._critic_value`` is this, compiled with the loss."""
+        return self.critic(td.select(*self.critic.in_keys))[self.gae.tensor_keys.value]
+
+    _critic_value = _critic_value_eager
 
     def _sgd_step(self, mb: TensorDictBase, sums: dict) -> None:
         """One minibatch: loss and gradients, the gradients' all-reduce (distributed), their clip,

@@ -634,3 +634,28 @@ def test_dropout_only_in_the_update():
     assert not any(no_grad)  # eval mode without gradients: collection and GAE
     assert all(with_grad)  # train mode in the update
     assert not parts.actor.training and not parts.critic.training  # left in eval mode for the next collection
+
+
+def test_compiled_gae_critic_equals_eager():
+    """With algo.compile, GAE's critic calls go through torch.compile (inductor's default mode):
+    the same values, advantages and targets as the eager critic, and no fallback to eager."""
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    parts = _policy("tcn", n=8)
+    env = _env_for(parts, 8)
+    with torch.no_grad():
+        batch = env.rollout(8, parts.rollout_policy, break_when_any_done=False)
+    out = {}
+    for compiled in (False, True):
+        ppo = PPO(env, parts, PPOConfig(steps_per_env=8, compile=compiled), run_dir="/tmp/siglona_test_gae_c",
+                  progress=False)
+        ppo._train_mode(False)
+        out[compiled] = batch.clone()
+        with torch.no_grad():
+            ppo._advantages(out[compiled])
+    assert ppo._critic_value.compiled is not None  # ran compiled
+    for key in ("state_value", ("next", "state_value"), "advantage", "value_target"):
+        torch.testing.assert_close(out[True][key], out[False][key], rtol=1e-5, atol=1e-6, msg=str(key))
+    assert out[True]["advantage"].abs().max() > 1e-3
+    assert set(out[True].keys(True, True)) == set(out[False].keys(True, True))

@@ -22,7 +22,7 @@ deadline: null      # Unix time at which to stop (wall-clock limit of a job)
 save_every: 100
 keep_every: null    # also keep checkpoint_it<N>.pt every N iterations (equal-budget comparisons)
 log_every: 1
-compile: null       # torch.compile the loss (forward + backward) of each minibatch; null: on for CUDA
+compile: null       # torch.compile the loss (forward + backward) of each minibatch and GAE's critic calls; null: on for CUDA
                     # (non-recurrent policies; 1.87x per SigLoMa PPO iteration on an H200), off on CPU
 compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
 compile_policy: false    # torch.compile the collector's policy call (torchrl Collector(compile_policy=))
