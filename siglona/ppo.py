@@ -424,15 +424,15 @@ class PPO:
 
     def _advantages(self, batch: TensorDictBase) -> None:
         """GAE over ``batch`` [num_envs, T]: writes the state values of the steps and of the next
-        steps, the advantages and the value targets. A feed-forward critic runs on the steps and
-        on the next steps in two calls (compiled with the loss under ``algo.compile``), and the recursion runs backwards over the T steps
-        (:func:`gae_recursion`), all without a host read. TorchRL's GAE module first stacks both
-        halves into one copy of every critic input and vmaps the critic over it (with its
-        recursion's padding most likely the six concatenations of 2.6 ms in an update at 8192
-        worlds on an H100, thirty-eighth session); it reads the next observations for NaN on the
-        host, and its vectorised recursion splits the rows at episode ends with data-dependent
-        shapes (five host reads). Same values as the module (a test). A recurrent
-        critic goes through the module, which marks the next steps' sequence starts."""
+        steps, the advantages and the value targets. A feed-forward critic runs on the steps and on
+        the next steps in two calls (compiled with the loss under ``algo.compile``), and the
+        recursion runs backwards over the T steps (:func:`gae_recursion`), all without a host read.
+        TorchRL's GAE module first stacks both halves into one copy of every critic input and vmaps
+        the critic over it (with its recursion's padding most likely the six concatenations of 2.6
+        ms in an update at 8192 worlds on an H100, thirty-eighth session); it reads the next
+        observations for NaN on the host, and its vectorised recursion splits the rows at episode
+        ends with data-dependent shapes (five host reads). Same values as the module (a test). A
+        recurrent critic goes through the module, which marks the next steps' sequence starts."""
         if self.recurrent:
             self.gae(batch)
             return

@@ -116,7 +116,7 @@ def test_siglona_reset_without_forward_pass_gives_the_same_rollout():
     assert [e.base_env.base.reset_forward for e in envs] == [True, False]
     gen = torch.Generator().manual_seed(1)
     actions = [0.4 * (2 * torch.rand(4, 4, generator=gen) - 1) for _ in range(12)]
-    runs, xpos_differ = [], []
+    runs = []
     for env in envs:
         env.set_seed(0)
         td, steps = env.reset(), []

@@ -222,9 +222,9 @@ class Go2:
         the new state. The next :meth:`apply_action` recomputes all of them from ``qpos``,
         ``qvel`` and ``ctrl`` (MuJoCo Warp writes the solver's warm start in the integration, not
         in forward), so a caller whose reset observation reads only the state may pass False:
-        the trajectory is the same, one forward pass (a fifth of a control step's physics at
-        decimation 4) cheaper. Until that step, the derived quantities of the reset worlds are
-        those of their last state.
+        the trajectory is the same, and a reset costs one forward pass less (about one physics
+        step of the ``decimation`` in a control step). Until that step, the derived quantities of
+        the reset worlds are those of their last state.
         """
         n, dev, ic = self.num_envs, self.device, self.init_cfg
         u_xy = self._rand((n, 2), gen) if ic.xy_range > 0 else None

@@ -14,7 +14,7 @@ NWORLD=${NWORLD:-8192}
 ROWS=${ROWS:-physics siglona_tf siglona_collect_compile siglona_ppo_compile}
 SETS=${SETS:-"defaults|$SPEED_OPTS|task.compile_reset=true|task.compile_controller=true|perception.history.compile=true|env.sync_free_reset=true $SPEED_OPTS|task.compile_mode=reduce-overhead"}
 IFS='|' read -ra sets <<< "$SETS"
-mkdir -p /tmp/options
+rm -rf /tmp/options && mkdir -p /tmp/options  # a warm machine keeps an earlier call's sets: not theirs to report
 for i in "${!sets[@]}"; do
   s=${sets[$i]}
   left=$(( LIMIT - $(el) - 10 ))
