@@ -122,6 +122,8 @@ def test_compiled_task_step_and_reset_equal_eager():
         LocoManipConfig(compile_reset=None)
     with pytest.raises(ValueError, match="task.compile_controller"):
         LocoManipConfig(compile_controller="yes")
+    with pytest.raises(ValueError, match="task.reset_forward"):
+        LocoManipConfig(reset_forward="no")
     with pytest.raises(ValueError, match="task.compile_mode"):
         LocoManipConfig(compile_mode="fast")
     outs = []
