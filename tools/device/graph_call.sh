@@ -4,7 +4,9 @@
 # speed of the defaults and of every opt-in option with the graphed rollout at NWORLD (8192) worlds
 # (LIMIT: seconds for those sets, from their start), then the profile of an iteration with the graph
 # (PROFILE_S s; the compiled update's first minibatches take most of it). Back in $OUT:
-# install.txt, graph_test.txt, diag.txt, options.txt/json, options/*.txt, profile.txt, log.txt.
+# install.txt, graph_test.txt, diag.txt, options.txt/json, options/*.txt, profile.txt, log.txt; with
+# TRAIN_S > 0 also a training run of that many seconds at the end (SIG_ARGS, tools/device/siglona.sh:
+# sig_train.txt, sig/metrics.jsonl and sig/checkpoint.pt).
 # SIGLONA_COMMIT=<hash> bash tools/device/graph_call.sh   (carry .gpu/p4 .menagerie .objects)
 [ -n "$SKIP_INSTALL" ] || bash .gpu/p4/install.sh > $OUT/install.txt 2>&1 || { tail -5 $OUT/install.txt; exit 1; }
 source "$(dirname "$0")/common.sh"
@@ -25,12 +27,15 @@ ROWS=${ROWS:-"physics siglona_collect_compile siglona_ppo_compile"} ITERS=${ITER
   SETS=${SETS:-"defaults|$EVERY"} \
   LIMIT=${LIMIT:-290} bash "$(dirname "$0")/speed_options.sh" > /dev/null
 # each set's bench output (a failed capture's warning names its first error) comes back too
-mkdir -p $OUT/options && for f in /tmp/options/*.txt; do tail -c 20000 "$f" > $OUT/options/$(basename "$f"); done
-grep -h "cudagraph_rollout\|cudagraph_update\|Warning" /tmp/options/*.txt | sort | uniq -c | head -20 >> $L
+mkdir -p $OUT/options && for f in /tmp/options/*.txt; do [ -f "$f" ] && tail -c 20000 "$f" > $OUT/options/$(basename "$f"); done
+grep -hs "cudagraph_rollout\|cudagraph_update\|Warning" /tmp/options/*.txt | sort | uniq -c | head -20 >> $L
 if [ "${PROFILE_S:-190}" -gt 0 ]; then
   timeout ${PROFILE_S:-190} python benchmarks/profile_iteration.py --num-envs $NWORLD --compile --top 30 \
     --set $EVERY ${PROFILE_SET:-} 2>&1 | filt \
     | grep -v '^Warp\|^   [A-Z]\|^     ["/]' > $OUT/profile.txt  # not Warp's banner (the top ops' lines are indented too)
   echo "== profile exit $? at $(el)s" >> $L
+fi
+if [ "${TRAIN_S:-0}" -gt 0 ]; then  # then TRAIN_S s of SigLoMa training (SIG_ARGS; siglona.sh, which installs nothing)
+  LIMIT=$TRAIN_S BENCH_S=0 bash "$(dirname "$0")/siglona.sh" > /dev/null
 fi
 tail -c 6000 $L
