@@ -92,6 +92,28 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
     torch.testing.assert_close(ppo3.actor.state_dict(), state["actor"])
 
 
+def test_ppo_with_bf16_autocast_learns_the_point_mass_as_float32_does(tmp_path):
+    """algo.amp=bf16 (the loss's forward under autocast) trains the point mass of the test above
+    as float32 does: from the random policy's -0.7 a step to within 0.01 of float32's final reward
+    (about -0.02 a step, seen 2026-12-21 on this CPU for both)."""
+    policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
+              "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
+    final = {}
+    for amp in (None, "bf16"):
+        torch.manual_seed(0)
+        env = PointMass()
+        parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
+        cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
+                        max_iterations=25, save_every=1000, amp=amp)
+        rewards = []
+        PPO(env, parts, cfg, run_dir=tmp_path / str(amp), progress=False).train(
+            on_iteration=lambda p, logs: rewards.append(logs["reward_step_mean"]))
+        assert sum(rewards[:3]) / 3 < -0.5
+        final[amp] = sum(rewards[-3:]) / 3
+    assert final["bf16"] > -0.1
+    assert abs(final["bf16"] - final[None]) < 0.01, final
+
+
 def _cfg(overrides):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         return compose("config", overrides=overrides)
