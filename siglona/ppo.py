@@ -436,10 +436,9 @@ class PPO:
         if self.recurrent:
             self.gae(batch)
             return
-        keys = self.gae.tensor_keys
+        keys, nxt = self.gae.tensor_keys, batch["next"]
         value = self._critic_value(batch)
-        next_value = self._critic_value(batch["next"])
-        nxt = batch["next"]
+        next_value = self._critic_value(nxt)
         advantage = gae_recursion(self.cfg.gamma, self.cfg.lmbda, value, next_value, nxt[keys.reward],
                                   nxt[keys.done], nxt[keys.terminated])
         batch.set(keys.value, value)
