@@ -83,9 +83,11 @@ class PerceptionConfig:
             raise ValueError(f"perception.mode must be sim50, kf5hz or raw5hz, got {self.mode!r}")
 
 
-def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0, device=None) -> list:
+def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0, device=None,
+                          reset_capacity: int = 0) -> list:
     """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period, for
-    an env on ``device`` (which decides ``sigma.compile: null``)."""
+    an env on ``device`` (which decides ``sigma.compile: null``); ``reset_capacity``: that of the
+    Sigma Points' partial reset (``env.reset_capacity``)."""
     from .transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
                              PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
 
@@ -94,7 +96,8 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
         compile_sigma = device is not None and torch.device(device).type == "cuda"
     K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
     ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
-                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=compile_sigma)]
+                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=compile_sigma,
+                              reset_capacity=reset_capacity)]
     nc = pcfg.noise
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
@@ -133,12 +136,13 @@ def make_siglona_env(cfg, device: str, controller=None):
 
     task = dict(to_container(cfg.task))
     task.pop("name", None)
-    common = {"num_envs": int(cfg.env.num_envs), "device": device,
+    common = {"num_envs": int(cfg.env.num_envs), "device": device, "reset_capacity": cfg.env.get("reset_capacity", 0),
               "robot": to_container(cfg.robot), "sim": to_container(cfg.env.sim)}
     lcfg = from_dict(LocoManipConfig, {**task, **common}, "task")
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
-    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device)
+    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device,
+                               reset_capacity=lcfg.reset_capacity)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
     env.sync_free_reset = sync_free_reset(cfg)
     env.compile_reset_merge = lcfg.compile_reset  # the merge of a partial reset, compiled with the rest of it

@@ -56,8 +56,8 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
     state, in_step = {}, [False]
     orig_state, orig_after = base._state, base._after_physics_eager
 
-    def spy_state():
-        s = orig_state()
+    def spy_state(*args):
+        s = orig_state(*args)
         if in_step[0]:
             state.update(s)
         return s
@@ -72,6 +72,7 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
     # the spies see the eager step and reset only
     base._state, base._after_physics = spy_state, spy_after
     base._reset_observe, base._reset_task = base._reset_observe_eager, base._reset_task_eager
+    base._reset_view = base._reset_view_rows = base._view_eager
     n, dev = objects_per_world.shape[0], base.device
     finished = torch.zeros(n, dtype=torch.bool, device=dev)
     rec = {"outcome": torch.zeros(n, dtype=torch.long, device=dev),

@@ -19,6 +19,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from ..config import TORCH_COMPILE_MODES, CompiledOrEager
 from ..transforms._geometry import rotate_vectors, small_matmul
+from ..transforms._rows import on_reset_rows
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv
@@ -123,6 +124,13 @@ class LocoManipConfig:
     # for one forward pass less a step. Turn it on for observation terms that read MuJoCo's derived
     # quantities (xpos, site_xpos, contacts, sensors) of a reset world.
     reset_forward: bool = False
+    # The reset's view of the object (its cloud in the camera frame and whether it is in view) for
+    # at most this many reset worlds a step, gathered into a batch of that size
+    # (siglona.transforms._rows.on_reset_rows): a sync-free reset runs every step over every world,
+    # and only the worlds that ended keep it. More worlds reset at once run at full size, so the
+    # result is the same either way. Pays inside a CUDA graph (algo.cudagraph_rollout), where a
+    # replay runs only one of the two; elsewhere both run. 0: off. From env.reset_capacity.
+    reset_capacity: int = 0
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -150,10 +158,16 @@ class LocoManipConfig:
             raise ValueError(f"task.compile_reset must be true or false, got {self.compile_reset!r}")
         if self.reset_forward not in (True, False):
             raise ValueError(f"task.reset_forward must be true or false, got {self.reset_forward!r}")
+        if isinstance(self.reset_capacity, bool) or not isinstance(self.reset_capacity, int) or self.reset_capacity < 0:
+            raise ValueError(f"env.reset_capacity must be a whole number >= 0 (0: off), got {self.reset_capacity!r}")
         if self.compile_controller not in (True, False):
             raise ValueError(f"task.compile_controller must be true or false, got {self.compile_controller!r}")
         if self.compile_mode not in TORCH_COMPILE_MODES:
             raise ValueError(f"task.compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
+
+
+def _finite(x: torch.Tensor) -> torch.Tensor:
+    return torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 PROPRIO_SIZE = 3 + 3 + 3 + 4 + 3  # gravity, lin vel, ang vel, previous action, task one-hot
@@ -214,6 +228,10 @@ class LocoManipEnv(BatchedEnv):
                                                "task reset", cfg.compile_mode)
             self._reset_observe = CompiledOrEager(self._reset_observe_eager, "task.compile_reset",
                                                   "reset observation", cfg.compile_mode)
+            self._reset_view = CompiledOrEager(self._view_eager, "task.compile_reset", "reset view",
+                                               cfg.compile_mode)
+            self._reset_view_rows = CompiledOrEager(self._view_eager, "task.compile_reset", "reset view of the rows",
+                                                    cfg.compile_mode)
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
@@ -385,21 +403,41 @@ class LocoManipEnv(BatchedEnv):
     _place_camera = _place_camera_eager
 
     # -- observations --------------------------------------------------------------------------
-    def camera_pose(self) -> torch.Tensor:
-        T_wb = make_transform(quat_to_mat(self.base.base_quat), self.base.base_pos)
-        return small_matmul(T_wb, self.T_base_cam)
+    def camera_pose(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``T_world_cam`` [N, 4, 4] of every world, or of the worlds ``rows``."""
+        quat, pos, T_bc = self.base.base_quat, self.base.base_pos, self.T_base_cam
+        if rows is not None:
+            quat, pos, T_bc = quat.index_select(0, rows), pos.index_select(0, rows), T_bc.index_select(0, rows)
+        return small_matmul(make_transform(quat_to_mat(quat), pos), T_bc)
 
-    def _clouds(self, T_wc: torch.Tensor):
+    def _clouds(self, T_wc: torch.Tensor, obj_rot=None, obj_pos=None, obj_idx=None):
+        """The object's surface points and normals in the camera frame (non-finite values as 0),
+        of every world, or of the worlds whose object pose and index are given."""
+        obj_rot = self.obj_rot if obj_rot is None else obj_rot
+        obj_pos = self.obj_pos if obj_pos is None else obj_pos
+        obj_idx = self.obj_idx if obj_idx is None else obj_idx
         R_wc, t_wc = T_wc[:, :3, :3], T_wc[:, :3, 3]
         R_cw = R_wc.transpose(-1, -2)
-        M = small_matmul(R_cw, self.obj_rot)                      # object -> camera rotation
-        t = rotate_vectors(R_cw, (self.obj_pos - t_wc).unsqueeze(-2)).squeeze(-2)
-        pts = self.bank.points[self.obj_idx]
-        nrm = self.bank.normals[self.obj_idx]
+        M = small_matmul(R_cw, obj_rot)                           # object -> camera rotation
+        t = rotate_vectors(R_cw, (obj_pos - t_wc).unsqueeze(-2)).squeeze(-2)
+        pts = self.bank.points[obj_idx]
+        nrm = self.bank.normals[obj_idx]
         # elementwise (rotate_vectors), not a batched GEMM with an inner size of 3
         points_c = rotate_vectors(M, pts) + t.unsqueeze(1)
         normals_c = rotate_vectors(M, nrm)
-        return points_c, normals_c
+        return _finite(points_c), _finite(normals_c)
+
+    def _view_eager(self, rows: torch.Tensor | None = None):
+        """``(points_c, normals_c, visible)`` of the reset's observation: the object's cloud in the
+        camera frame and whether it is in view, of every world or of the worlds ``rows`` (compiled
+        as ``self._reset_view`` / ``self._reset_view_rows`` with ``task.compile_reset``)."""
+        obj = (self.obj_rot, self.obj_pos, self.obj_idx)
+        if rows is not None:
+            obj = tuple(x.index_select(0, rows) for x in obj)
+        points_c, normals_c = self._clouds(self.camera_pose(rows), *obj)
+        return points_c, normals_c, self._visible_count(points_c, normals_c) >= MIN_VISIBLE
+
+    _reset_view = _reset_view_rows = _view_eager
 
     def _visible_count(self, points_c, normals_c) -> torch.Tensor:
         """Points the camera sees (back-face test and image bounds, as SigmaPointTransform)."""
@@ -407,7 +445,9 @@ class LocoManipEnv(BatchedEnv):
 
         return visibility_weights(points_c, normals_c, self.intrinsics)[0].sum(-1)
 
-    def _state(self):
+    def _state(self, view: tuple | None = None):
+        """The task's state after the physics; ``view``: the reset's ``(points_c, normals_c,
+        visible)``, computed on its own (``_view_eager``), in place of the step's."""
         b = self.base
         quat = b.base_quat
         yaw, pitch, roll = euler_zyx(quat)
@@ -416,24 +456,28 @@ class LocoManipEnv(BatchedEnv):
         err = pose_errors(ee, yaw, pitch, roll, tgt)
         e_pos, e_rot = weighted_errors(err, self.cfg.geometry)
         T_wc = self.camera_pose()
-        points_c, normals_c = self._clouds(T_wc)
+        if view is None:
+            points_c, normals_c = self._clouds(T_wc)
+            visible = self._visible_count(points_c, normals_c) >= MIN_VISIBLE
+        else:
+            points_c, normals_c, visible = view
         return {
             "ee": ee, "err": err, "e_pos": e_pos, "e_rot": e_rot, "T_wc": T_wc,
             "points_c": points_c, "normals_c": normals_c,
             "d_path": path_distance(ee, tgt), "gravity_b": b.projected_gravity,
             "lin_vel_b": b.lin_vel_b, "ang_vel_b": b.ang_vel_b,
             "success": is_success(err, self.cfg.geometry),
-            "visible": self._visible_count(points_c, normals_c) >= MIN_VISIBLE,
+            "visible": visible,
         }
 
     def _task_onehot(self) -> torch.Tensor:
         # not F.one_hot: its eager range check reads the device on the host every step
         return (self.task.unsqueeze(-1) == torch.arange(3, device=self.task.device)).float()
 
-    def _reset_observe_eager(self, noise: torch.Tensor | None) -> dict:
-        """The observation of the state after a reset (``self._reset_observe``, compiled when
-        ``task.compile_reset`` is on)."""
-        return self._observe(self._state(), noise)
+    def _reset_observe_eager(self, noise: torch.Tensor | None, view: tuple) -> dict:
+        """The observation of the state after a reset, with the reset's ``view`` (``_view_eager``;
+        ``self._reset_observe``, compiled when ``task.compile_reset`` is on)."""
+        return self._observe(self._state(view), noise)
 
     _reset_observe = _reset_observe_eager
 
@@ -452,10 +496,9 @@ class LocoManipEnv(BatchedEnv):
             s["d_path"].unsqueeze(-1), (self.hold.float() / self.hold_steps).unsqueeze(-1),
             self.obj_extents, visible,
         ], -1)
-        fin = lambda x: torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)  # noqa: E731
-        return {
-            "points_c": fin(s["points_c"]), "normals_c": fin(s["normals_c"]), "T_world_cam": fin(s["T_wc"]),
-            "proprio": fin(noisy), "critic_obs": fin(critic), "task_type": self.task.clone(),
+        return {  # the clouds are finite already (_clouds)
+            "points_c": s["points_c"], "normals_c": s["normals_c"], "T_world_cam": _finite(s["T_wc"]),
+            "proprio": _finite(noisy), "critic_obs": _finite(critic), "task_type": self.task.clone(),
         }
 
     # -- reset / step --------------------------------------------------------------------------
@@ -470,7 +513,8 @@ class LocoManipEnv(BatchedEnv):
         self._randomize_camera(mask)
         # drawn here (the eager observation drew it last, after the draw-free state)
         noise = self._randn(n, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
-        obs = self._reset_observe(noise)
+        view = on_reset_rows(mask, self.cfg.reset_capacity, self._reset_view_rows, self._reset_view)
+        obs = self._reset_observe(noise, view)
         false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
         return TensorDict({**obs, "success": false.clone(), "done": false,
                            "terminated": false.clone(), "truncated": false.clone()},

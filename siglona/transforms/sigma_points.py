@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 
 from siglona.transforms._geometry import as_intrinsics, PinholeIntrinsics, project_points, symmetric_eig3
+from siglona.transforms._rows import on_reset_rows
 from siglona.transforms._stateful import PerceptionTransform
 
 __all__ = ["SigmaPointTransform", "compute_sigma_points", "sigma_points_uvd", "NUM_SIGMA_POINTS"]
@@ -144,6 +145,12 @@ class SigmaPointTransform(PerceptionTransform):
         compile: run :func:`compute_sigma_points` through ``torch.compile`` (static shapes, the
             default inductor mode): its ~250 small ops become a few fused kernels. The first
             call compiles (seconds); a new batch or cloud size compiles again.
+        reset_capacity: a partial reset computes the Sigma Points of at most this many reset
+            rows, gathered into a batch of that size, and of every row when more are reset at
+            once (the result is the same; one flat batch dimension only). For resets that run
+            every step over every row (a sync-free reset) inside a CUDA graph, where a replay
+            runs one of the two computations (``siglona.transforms._rows.on_reset_rows``);
+            elsewhere both run. 0 (default): off.
 
     Examples:
         >>> import torch
@@ -176,11 +183,16 @@ class SigmaPointTransform(PerceptionTransform):
         seed: int = 0,
         reset_key: NestedKey | None = None,
         compile: bool = False,
+        reset_capacity: int = 0,
     ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(in_keys) != 2 or len(out_keys) != 2:
             raise ValueError("SigmaPointTransform takes in_keys=(points, normals) and out_keys=(sigma, valid)")
+        if isinstance(reset_capacity, bool) or not isinstance(reset_capacity, int) or reset_capacity < 0:
+            raise ValueError(f"SigmaPointTransform: reset_capacity must be a whole number >= 0, got {reset_capacity!r}")
         super().__init__(in_keys, out_keys, seed=seed, reset_key=reset_key)
+        self.reset_capacity = reset_capacity
+        self._rows_compiled = None
         self.compiled = compile
         self.uvd_key = uvd_key
         self.alpha_key = alpha_key
@@ -203,13 +215,20 @@ class SigmaPointTransform(PerceptionTransform):
             self._mark_state(batch, device)
 
     # ------------------------------------------------------------------ compute
-    def _compute(self, td: TensorDictBase) -> TensorDictBase:
+    def _compute(self, td: TensorDictBase, mask: torch.Tensor | None = None) -> TensorDictBase:
         points = self._get_input(td, self.in_keys[0])
         normals = self._get_input(td, self.in_keys[1])
         self._ensure_state(points)
-        sigma, valid, _, _ = self._step_fn(
-            points, normals, self.alpha, self.intrinsics, self.min_visible, self.near
-        )
+        args = (self.intrinsics, self.min_visible, self.near)
+        if mask is not None and self.reset_capacity > 0 and points.ndim == 3:
+            def rows(index):
+                return self._rows_fn(points.index_select(0, index), normals.index_select(0, index),
+                                     self.alpha.index_select(0, index), *args)[:2]
+
+            sigma, valid = on_reset_rows(mask, self.reset_capacity, rows,
+                                         lambda: self._step_fn(points, normals, self.alpha, *args)[:2])
+        else:
+            sigma, valid, _, _ = self._step_fn(points, normals, self.alpha, *args)
         td.set(self.out_keys[0], sigma)
         td.set(self.out_keys[1], valid)
         if self.uvd_key is not None:
@@ -218,6 +237,19 @@ class SigmaPointTransform(PerceptionTransform):
         if self.alpha_key is not None:
             td.set(self.alpha_key, self.alpha.clone())
         return td
+
+    @property
+    def _rows_fn(self):
+        """:func:`compute_sigma_points` for the gathered rows of a reset (``reset_capacity``),
+        compiled on its own with ``compile`` (a batch of another size)."""
+        if not self.compiled:
+            return compute_sigma_points
+        if self._rows_compiled is None:
+            from siglona.config import CompiledOrEager
+
+            self._rows_compiled = CompiledOrEager(compute_sigma_points, "SigmaPointTransform(compile=True)",
+                                                  "reset rows")
+        return self._rows_compiled
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._compute(next_tensordict)
@@ -229,8 +261,8 @@ class SigmaPointTransform(PerceptionTransform):
             mask = self._get_reset_mask(tensordict, batch, device)
             fresh = self._sample_alpha(batch, device, points.dtype)
             self.alpha = torch.where(mask, fresh, self.alpha)
-        else:
-            self._ensure_state(points)
+            return self._compute(tensordict_reset, mask)
+        self._ensure_state(points)
         return self._compute(tensordict_reset)
 
     # ------------------------------------------------------------------ specs
