@@ -11,7 +11,7 @@ from tensordict import TensorDict
 
 from _dummy_env import requires_cuda
 from siglona.transforms import SigmaPointTransform, compute_sigma_points
-from siglona.transforms._rows import on_reset_rows, reset_rows
+from siglona.transforms._rows import conditional_nodes_available, on_reset_rows, reset_rows
 from test_sigma_points import ellipsoid_clouds
 
 
@@ -142,6 +142,7 @@ def test_env_reset_capacity_bad_value():
 
 
 @requires_cuda
+@pytest.mark.skipif(not conditional_nodes_available(), reason="this torch has no conditional CUDA graph nodes")
 def test_on_reset_rows_graph_replays_take_the_branch_of_their_mask():
     # captured once, replayed with masks that fit the capacity and masks that do not: the graph's
     # conditional nodes take the compacted rows or every row, as the eager form does
@@ -175,5 +176,7 @@ def test_on_reset_rows_graph_replays_take_the_branch_of_their_mask():
             assert torch.equal(got[mask], want[mask]), k
         if k > cap:  # every row from the full branch
             assert torch.equal(outs[0], ref[0])
-        else:  # the compacted branch writes zeros outside the rows
-            assert (outs[0][~mask] == 0).all()
+        else:  # the compacted branch writes zeros outside the rows (and the spare slots' row)
+            spare = torch.zeros(n, dtype=torch.bool, device=dev)
+            spare[0] = k == 0
+            assert (outs[0][~mask & ~spare] == 0).all()

@@ -220,8 +220,7 @@ def test_speed_preset_turns_on_the_timed_options_only(experiment, tmp_path):
     diff = {k: fast.get(k) for k in set(base) | set(fast) if base.get(k) != fast.get(k)}
     assert diff == {"task.compile_reset": True, "task.compile_controller": True, "perception.noise.compile": True,
                     "perception.blind_spot.compile": True, "perception.history.compile": True,
-                    "env.sync_free_reset": True, "env.reset_capacity": 512, "algo.cudagraph_rollout": True,
-                    "algo.cudagraph_update": True}
+                    "env.sync_free_reset": True, "algo.cudagraph_rollout": True, "algo.cudagraph_update": True}
     algo = from_dict(PPOConfig, _cfg(["+speed=graphs"]).algo, "algo")
     env = PointMass(n=8)
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)

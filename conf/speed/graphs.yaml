@@ -18,7 +18,6 @@ perception:
     compile: true
 env:
   sync_free_reset: true
-  reset_capacity: 512  # the reset's view and Sigma Points for at most 512 reset worlds a step (conditional graph nodes)
 algo:
   cudagraph_rollout: true
   cudagraph_update: true
