@@ -84,10 +84,10 @@ class PerceptionConfig:
 
 
 def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0, device=None,
-                          reset_capacity: int = 0) -> list:
+                          masked_reset: bool = False) -> list:
     """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period, for
-    an env on ``device`` (which decides ``sigma.compile: null``); ``reset_capacity``: that of the
-    Sigma Points' partial reset (``env.reset_capacity``)."""
+    an env on ``device`` (which decides ``sigma.compile: null``); ``masked_reset``: the Sigma
+    Points' partial reset of the reset rows only (``env.masked_reset``)."""
     from .transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
                              PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
 
@@ -97,7 +97,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
     K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
     ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
                               min_visible=pcfg.sigma.min_visible, seed=seed, compile=compile_sigma,
-                              reset_capacity=reset_capacity)]
+                              masked_reset=masked_reset)]
     nc = pcfg.noise
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
@@ -136,13 +136,13 @@ def make_siglona_env(cfg, device: str, controller=None):
 
     task = dict(to_container(cfg.task))
     task.pop("name", None)
-    common = {"num_envs": int(cfg.env.num_envs), "device": device, "reset_capacity": cfg.env.get("reset_capacity", 0),
+    common = {"num_envs": int(cfg.env.num_envs), "device": device, "masked_reset": cfg.env.get("masked_reset", False),
               "robot": to_container(cfg.robot), "sim": to_container(cfg.env.sim)}
     lcfg = from_dict(LocoManipConfig, {**task, **common}, "task")
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
     ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device,
-                               reset_capacity=lcfg.reset_capacity)
+                               masked_reset=lcfg.masked_reset)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
     env.sync_free_reset = sync_free_reset(cfg)
     env.compile_reset_merge = lcfg.compile_reset  # the merge of a partial reset, compiled with the rest of it

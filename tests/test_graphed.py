@@ -361,15 +361,15 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
 
 
 @requires_cuda
-@pytest.mark.parametrize("reset_capacity", [0, 4])
-def test_graph_replays_equal_the_eager_rollouts(reset_capacity):  # pragma: no cover - CUDA only
+@pytest.mark.parametrize("masked_reset", [False, True])
+def test_graph_replays_equal_the_eager_rollouts(masked_reset):  # pragma: no cover - CUDA only
     """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
     1-2 are the warm-up), every key within the GPU's own run-to-run spread, with resets at every
-    step. With ``env.reset_capacity=4`` the replays take the compacted reset or the full one by
-    the graph's conditional nodes, step by step (about 4 of the 64 worlds reset a step)."""
+    step; with ``env.masked_reset=true`` too (the reset's view and Sigma Points in Warp kernels
+    that skip the worlds not reset)."""
     batches = {}
     for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
-        env, actor = graph_test_env("cuda", reset_capacity=reset_capacity)
+        env, actor = graph_test_env("cuda", masked_reset=masked_reset)
         torch.manual_seed(1)
         # 4 steps a batch: on an H200 two eager runs stayed within 2.1e-4 for 24 steps, then a few
         # worlds parted by up to 0.78 (contacts amplify the GPU's nondeterminism); 20 steps stay short of that
@@ -400,6 +400,3 @@ def test_graph_replays_equal_the_eager_rollouts(reset_capacity):  # pragma: no c
     print("largest differences to the eager run (graph, eager again, batch, key):",
           sorted(worst, key=lambda w: w[:3], reverse=True)[:5])
     assert batches["graph"][4]["next", "done"].any()
-    if reset_capacity:  # the replayed steps took both branches
-        ends = [int(n) for b in batches["graph"][2:] for n in b["next", "done"].squeeze(-1).sum(0)]
-        assert any(e <= reset_capacity for e in ends) and any(e > reset_capacity for e in ends), ends

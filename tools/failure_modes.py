@@ -72,7 +72,7 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
     # the spies see the eager step and reset only
     base._state, base._after_physics = spy_state, spy_after
     base._reset_observe, base._reset_task = base._reset_observe_eager, base._reset_task_eager
-    base._reset_view = base._reset_view_rows = base._view_eager
+    base._reset_view, base._reset_pose = base._view_eager, base._object_in_camera
     n, dev = objects_per_world.shape[0], base.device
     finished = torch.zeros(n, dtype=torch.bool, device=dev)
     rec = {"outcome": torch.zeros(n, dtype=torch.long, device=dev),

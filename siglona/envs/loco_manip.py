@@ -18,8 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from ..config import TORCH_COMPILE_MODES, CompiledOrEager
-from ..transforms._geometry import rotate_vectors, small_matmul
-from ..transforms._rows import on_reset_rows
+from ..transforms._geometry import PinholeIntrinsics, rotate_vectors, small_matmul
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv
@@ -31,6 +30,7 @@ from .rotations import euler_zyx, make_transform, quat_from_euler_zyx, quat_rota
 from .sim import SimConfig
 from .task import (TASK_NAMES, Targets, TaskGeometryConfig, is_failure, is_success,
                    optimal_pose, path_distance, pose_errors, weighted_errors)
+from .view import reset_view
 
 
 @dataclass
@@ -124,13 +124,13 @@ class LocoManipConfig:
     # for one forward pass less a step. Turn it on for observation terms that read MuJoCo's derived
     # quantities (xpos, site_xpos, contacts, sensors) of a reset world.
     reset_forward: bool = False
-    # The reset's view of the object (its cloud in the camera frame and whether it is in view) for
-    # at most this many reset worlds a step, gathered into a batch of that size
-    # (siglona.transforms._rows.on_reset_rows): a sync-free reset runs every step over every world,
-    # and only the worlds that ended keep it. More worlds reset at once run at full size, so the
-    # result is the same either way. Pays inside a CUDA graph (algo.cudagraph_rollout), where a
-    # replay runs only one of the two; elsewhere both run. 0: off. From env.reset_capacity.
-    reset_capacity: int = 0
+    # The reset's view of the object (its cloud in the camera frame and whether it is in view)
+    # through one Warp kernel whose threads of the worlds not reset return at once
+    # (siglona.envs.view.reset_view), not torch ops over every world: a sync-free reset runs every
+    # step over every world, and only the worlds that ended keep it. The same values (up to the
+    # rounding of another kernel); the rows of the worlds not reset are left unwritten, as a
+    # partial reset does not keep them. From env.masked_reset.
+    masked_reset: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -158,8 +158,8 @@ class LocoManipConfig:
             raise ValueError(f"task.compile_reset must be true or false, got {self.compile_reset!r}")
         if self.reset_forward not in (True, False):
             raise ValueError(f"task.reset_forward must be true or false, got {self.reset_forward!r}")
-        if isinstance(self.reset_capacity, bool) or not isinstance(self.reset_capacity, int) or self.reset_capacity < 0:
-            raise ValueError(f"env.reset_capacity must be a whole number >= 0 (0: off), got {self.reset_capacity!r}")
+        if not isinstance(self.masked_reset, bool):
+            raise ValueError(f"env.masked_reset must be true or false, got {self.masked_reset!r}")
         if self.compile_controller not in (True, False):
             raise ValueError(f"task.compile_controller must be true or false, got {self.compile_controller!r}")
         if self.compile_mode not in TORCH_COMPILE_MODES:
@@ -230,8 +230,8 @@ class LocoManipEnv(BatchedEnv):
                                                   "reset observation", cfg.compile_mode)
             self._reset_view = CompiledOrEager(self._view_eager, "task.compile_reset", "reset view",
                                                cfg.compile_mode)
-            self._reset_view_rows = CompiledOrEager(self._view_eager, "task.compile_reset", "reset view of the rows",
-                                                    cfg.compile_mode)
+            self._reset_pose = CompiledOrEager(self._object_in_camera, "task.compile_reset", "reset object pose",
+                                               cfg.compile_mode)
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
@@ -403,41 +403,46 @@ class LocoManipEnv(BatchedEnv):
     _place_camera = _place_camera_eager
 
     # -- observations --------------------------------------------------------------------------
-    def camera_pose(self, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """``T_world_cam`` [N, 4, 4] of every world, or of the worlds ``rows``."""
-        quat, pos, T_bc = self.base.base_quat, self.base.base_pos, self.T_base_cam
-        if rows is not None:
-            quat, pos, T_bc = quat.index_select(0, rows), pos.index_select(0, rows), T_bc.index_select(0, rows)
-        return small_matmul(make_transform(quat_to_mat(quat), pos), T_bc)
+    def camera_pose(self) -> torch.Tensor:
+        T_wb = make_transform(quat_to_mat(self.base.base_quat), self.base.base_pos)
+        return small_matmul(T_wb, self.T_base_cam)
 
-    def _clouds(self, T_wc: torch.Tensor, obj_rot=None, obj_pos=None, obj_idx=None):
-        """The object's surface points and normals in the camera frame (non-finite values as 0),
-        of every world, or of the worlds whose object pose and index are given."""
-        obj_rot = self.obj_rot if obj_rot is None else obj_rot
-        obj_pos = self.obj_pos if obj_pos is None else obj_pos
-        obj_idx = self.obj_idx if obj_idx is None else obj_idx
-        R_wc, t_wc = T_wc[:, :3, :3], T_wc[:, :3, 3]
-        R_cw = R_wc.transpose(-1, -2)
-        M = small_matmul(R_cw, obj_rot)                           # object -> camera rotation
-        t = rotate_vectors(R_cw, (obj_pos - t_wc).unsqueeze(-2)).squeeze(-2)
-        pts = self.bank.points[obj_idx]
-        nrm = self.bank.normals[obj_idx]
+    def _object_in_camera(self, T_wc: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(M [N, 3, 3], t [N, 3])`` with ``p_camera = M p_object + t`` (``self._reset_pose``,
+        compiled with ``task.compile_reset``)."""
+        T_wc = self.camera_pose() if T_wc is None else T_wc
+        R_cw, t_wc = T_wc[:, :3, :3].transpose(-1, -2), T_wc[:, :3, 3]
+        M = small_matmul(R_cw, self.obj_rot)
+        t = rotate_vectors(R_cw, (self.obj_pos - t_wc).unsqueeze(-2)).squeeze(-2)
+        return M, t
+
+    _reset_pose = _object_in_camera
+
+    def _clouds(self, T_wc: torch.Tensor):
+        """The object's surface points and normals in the camera frame (non-finite values as 0)."""
+        M, t = self._object_in_camera(T_wc)
+        pts = self.bank.points[self.obj_idx]
+        nrm = self.bank.normals[self.obj_idx]
         # elementwise (rotate_vectors), not a batched GEMM with an inner size of 3
         points_c = rotate_vectors(M, pts) + t.unsqueeze(1)
         normals_c = rotate_vectors(M, nrm)
         return _finite(points_c), _finite(normals_c)
 
-    def _view_eager(self, rows: torch.Tensor | None = None):
+    def _view_eager(self):
         """``(points_c, normals_c, visible)`` of the reset's observation: the object's cloud in the
-        camera frame and whether it is in view, of every world or of the worlds ``rows`` (compiled
-        as ``self._reset_view`` / ``self._reset_view_rows`` with ``task.compile_reset``)."""
-        obj = (self.obj_rot, self.obj_pos, self.obj_idx)
-        if rows is not None:
-            obj = tuple(x.index_select(0, rows) for x in obj)
-        points_c, normals_c = self._clouds(self.camera_pose(rows), *obj)
+        camera frame and whether it is in view (``self._reset_view``, compiled with
+        ``task.compile_reset``)."""
+        points_c, normals_c = self._clouds(self.camera_pose())
         return points_c, normals_c, self._visible_count(points_c, normals_c) >= MIN_VISIBLE
 
-    _reset_view = _reset_view_rows = _view_eager
+    _reset_view = _view_eager
+
+    def _masked_view(self, mask: torch.Tensor):
+        """The reset's view of the worlds of ``mask`` only (``env.masked_reset``; Warp kernel)."""
+        M, t = self._reset_pose()
+        points_c, normals_c, count = reset_view(mask, M, t, self.obj_idx, self.bank.points, self.bank.normals,
+                                                PinholeIntrinsics(*self.intrinsics))
+        return points_c, normals_c, count >= MIN_VISIBLE
 
     def _visible_count(self, points_c, normals_c) -> torch.Tensor:
         """Points the camera sees (back-face test and image bounds, as SigmaPointTransform)."""
@@ -513,7 +518,7 @@ class LocoManipEnv(BatchedEnv):
         self._randomize_camera(mask)
         # drawn here (the eager observation drew it last, after the draw-free state)
         noise = self._randn(n, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
-        view = on_reset_rows(mask, self.cfg.reset_capacity, self._reset_view_rows, self._reset_view)
+        view = self._masked_view(mask) if self.cfg.masked_reset else self._reset_view()
         obs = self._reset_observe(noise, view)
         false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
         return TensorDict({**obs, "success": false.clone(), "done": false,

@@ -21,6 +21,9 @@ import warp as wp
 
 import mujoco_warp as mjw
 
+from ..warp_launch import warp_stream as _warp_stream
+from ..warp_launch import wp_device as _wp_device
+
 # Model fields that domain randomisation writes per world (leading dimension nworld).
 BATCHED_FIELDS = ("geom_friction", "geom_solref", "body_mass", "body_ipos")
 
@@ -47,24 +50,6 @@ class SimConfig:
         for name in ("nworld", "decimation", "nconmax", "njmax"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"sim.{name} must be a positive integer, got {getattr(self, name)}")
-
-
-def _wp_device(device: torch.device) -> str:
-    return "cpu" if device.type == "cpu" else f"cuda:{device.index or 0}"
-
-
-_WARP_STREAMS: dict = {}
-
-
-def _warp_stream(ts: "torch.cuda.Stream"):
-    """One Warp wrapper per torch CUDA stream, kept for the process: Warp keeps one record per
-    CUDA stream, and a dropped wrapper's ``__del__`` erases it (with any capture it holds) even
-    while another wrapper of the same stream is in use."""
-    key = (ts.device_index, int(ts.cuda_stream))
-    w = _WARP_STREAMS.get(key)
-    if w is None:
-        w = _WARP_STREAMS[key] = wp.stream_from_torch(ts)
-    return w
 
 
 _SPARE_SLOTS = 4096  # where contact_table's unused contact slots write, spread out

@@ -10,10 +10,11 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 
 from siglona.transforms._geometry import as_intrinsics, PinholeIntrinsics, project_points, symmetric_eig3
-from siglona.transforms._rows import on_reset_rows
+from siglona.transforms._masked import masked_moments
 from siglona.transforms._stateful import PerceptionTransform
 
-__all__ = ["SigmaPointTransform", "compute_sigma_points", "sigma_points_uvd", "NUM_SIGMA_POINTS"]
+__all__ = ["SigmaPointTransform", "compute_sigma_points", "sigma_points_from_moments", "sigma_points_uvd",
+           "NUM_SIGMA_POINTS"]
 
 NUM_SIGMA_POINTS = 7
 
@@ -79,8 +80,6 @@ def weighted_sigma_points(points: torch.Tensor, weights: torch.Tensor, count: to
     uniform weights on back-projected depth pixels on the robot (pixel density already carries
     the solid-angle weighting there)."""
     p = points
-    batch = p.shape[:-2]
-    valid = count >= min_visible
     total = weights.sum(-1, keepdim=True)
     wn = weights / total.clamp_min(torch.finfo(p.dtype).tiny)
     mu = (wn.unsqueeze(-1) * p).sum(-2)  # [*B, 3]
@@ -90,6 +89,17 @@ def weighted_sigma_points(points: torch.Tensor, weights: torch.Tensor, count: to
     # among the largest kernels of the collection step at 8192 worlds on an H200
     wd = wn.unsqueeze(-1) * d
     cov = (wd.unsqueeze(-1) * d.unsqueeze(-2)).sum(-3)  # [*B, 3, 3]
+    return sigma_points_from_moments(mu, cov, count, alpha, min_visible, min_spread)
+
+
+def sigma_points_from_moments(mu: torch.Tensor, cov: torch.Tensor, count: torch.Tensor, alpha: torch.Tensor | float,
+                              min_visible: int = 10, min_spread: float = 1e-9):
+    """The 7 Sigma Points ``(sigma [*B, 7, 3], valid [*B])`` of a cloud's weighted centroid
+    ``mu [*B, 3]``, centred covariance ``cov [*B, 3, 3]`` and point count ``count [*B]`` (the last
+    step of :func:`weighted_sigma_points`)."""
+    p = mu
+    batch = p.shape[:-1]
+    valid = count >= min_visible
     evals, evecs = symmetric_eig3(cov)
     # A cloud without a 2-D spread (all points on a line, or one point repeated) has no usable
     # shape: not valid. Planar clouds (one face seen head-on) stay valid.
@@ -145,12 +155,12 @@ class SigmaPointTransform(PerceptionTransform):
         compile: run :func:`compute_sigma_points` through ``torch.compile`` (static shapes, the
             default inductor mode): its ~250 small ops become a few fused kernels. The first
             call compiles (seconds); a new batch or cloud size compiles again.
-        reset_capacity: a partial reset computes the Sigma Points of at most this many reset
-            rows, gathered into a batch of that size, and of every row when more are reset at
-            once (the result is the same; one flat batch dimension only). For resets that run
-            every step over every row (a sync-free reset) inside a CUDA graph, where a replay
-            runs one of the two computations (``siglona.transforms._rows.on_reset_rows``);
-            elsewhere both run. 0 (default): off.
+        masked_reset: a partial reset computes the visible-weighted moments of the reset rows
+            only, in one Warp kernel whose threads of the other rows return at once
+            (``siglona.transforms._masked.masked_moments``; one flat batch dimension, float32), for
+            resets that run every step over every row (a sync-free reset). The same Sigma Points
+            up to the rounding of another summation; rows outside the mask, which a partial
+            reset does not keep, get those of an empty cloud. Default off.
 
     Examples:
         >>> import torch
@@ -183,16 +193,16 @@ class SigmaPointTransform(PerceptionTransform):
         seed: int = 0,
         reset_key: NestedKey | None = None,
         compile: bool = False,
-        reset_capacity: int = 0,
+        masked_reset: bool = False,
     ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(in_keys) != 2 or len(out_keys) != 2:
             raise ValueError("SigmaPointTransform takes in_keys=(points, normals) and out_keys=(sigma, valid)")
-        if isinstance(reset_capacity, bool) or not isinstance(reset_capacity, int) or reset_capacity < 0:
-            raise ValueError(f"SigmaPointTransform: reset_capacity must be a whole number >= 0, got {reset_capacity!r}")
+        if not isinstance(masked_reset, bool):
+            raise ValueError(f"SigmaPointTransform: masked_reset must be True or False, got {masked_reset!r}")
         super().__init__(in_keys, out_keys, seed=seed, reset_key=reset_key)
-        self.reset_capacity = reset_capacity
-        self._rows_compiled = None
+        self.masked_reset = bool(masked_reset)
+        self._moments_compiled = None
         self.compiled = compile
         self.uvd_key = uvd_key
         self.alpha_key = alpha_key
@@ -219,16 +229,12 @@ class SigmaPointTransform(PerceptionTransform):
         points = self._get_input(td, self.in_keys[0])
         normals = self._get_input(td, self.in_keys[1])
         self._ensure_state(points)
-        args = (self.intrinsics, self.min_visible, self.near)
-        if mask is not None and self.reset_capacity > 0 and points.ndim == 3:
-            def rows(index):
-                return self._rows_fn(points.index_select(0, index), normals.index_select(0, index),
-                                     self.alpha.index_select(0, index), *args)[:2]
-
-            sigma, valid = on_reset_rows(mask, self.reset_capacity, rows,
-                                         lambda: self._step_fn(points, normals, self.alpha, *args)[:2])
+        if mask is not None and self.masked_reset and points.ndim == 3 and points.dtype == torch.float32:
+            count, mu, cov = masked_moments(mask, points, normals, self.intrinsics, self.near)
+            sigma, valid = self._moments_fn(mu, cov, count, self.alpha, self.min_visible)
         else:
-            sigma, valid, _, _ = self._step_fn(points, normals, self.alpha, *args)
+            sigma, valid, _, _ = self._step_fn(points, normals, self.alpha, self.intrinsics, self.min_visible,
+                                               self.near)
         td.set(self.out_keys[0], sigma)
         td.set(self.out_keys[1], valid)
         if self.uvd_key is not None:
@@ -239,17 +245,16 @@ class SigmaPointTransform(PerceptionTransform):
         return td
 
     @property
-    def _rows_fn(self):
-        """:func:`compute_sigma_points` for the gathered rows of a reset (``reset_capacity``),
-        compiled on its own with ``compile`` (a batch of another size)."""
+    def _moments_fn(self):
+        """:func:`sigma_points_from_moments` of ``masked_reset``, compiled on its own with ``compile``."""
         if not self.compiled:
-            return compute_sigma_points
-        if self._rows_compiled is None:
+            return sigma_points_from_moments
+        if self._moments_compiled is None:
             from siglona.config import CompiledOrEager
 
-            self._rows_compiled = CompiledOrEager(compute_sigma_points, "SigmaPointTransform(compile=True)",
-                                                  "reset rows")
-        return self._rows_compiled
+            self._moments_compiled = CompiledOrEager(sigma_points_from_moments, "SigmaPointTransform(compile=True)",
+                                                     "masked reset")
+        return self._moments_compiled
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._compute(next_tensordict)

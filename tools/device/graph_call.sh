@@ -11,7 +11,7 @@
 [ -n "$SKIP_INSTALL" ] || bash .gpu/p4/install.sh > $OUT/install.txt 2>&1 || { tail -5 $OUT/install.txt; exit 1; }
 source "$(dirname "$0")/common.sh"
 if [ "${TEST_S:-200}" -gt 0 ]; then  # TEST_S=0 skips it (timeout 0 would mean no limit)
-  timeout ${TEST_S:-200} python -m pytest -q -s -p no:cacheprovider tests/test_graphed.py tests/test_update_graph.py tests/test_reset_rows.py -k replays 2>&1 \
+  timeout ${TEST_S:-200} python -m pytest -q -s -p no:cacheprovider tests/test_graphed.py tests/test_update_graph.py -k replays 2>&1 \
     | filt | tail -60 > $OUT/graph_test.txt
   echo "== graph test exit $? at $(el)s" >> $L
   tail -3 $OUT/graph_test.txt >> $L

@@ -1,0 +1,147 @@
+"""The reset's view and Sigma Points for the reset rows only (env.masked_reset): the Warp kernels
+against the torch computations, and the SigLoMa pipeline with them against the same without."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from siglona.transforms import PinholeIntrinsics, SigmaPointTransform, compute_sigma_points, visibility_weights
+from siglona.transforms._masked import masked_moments
+from test_sigma_points import ellipsoid_clouds, np_sigma
+
+K = PinholeIntrinsics()
+
+
+def test_masked_moments_give_the_sigma_points_of_the_rows_of_the_mask():
+    # float64 NumPy Sigma Points (test_sigma_points.np_sigma) of the masked rows from the kernel's
+    # moments; the other rows are those of an empty cloud (zeros)
+    from siglona.transforms.sigma_points import sigma_points_from_moments
+
+    rng = np.random.default_rng(3)
+    p, n = ellipsoid_clouds(rng, 7)
+    p[5, :] += np.array([5.0, 0.0, 0.0], np.float32)  # out of the image: no visible point
+    mask = torch.tensor([True, False, True, True, False, True, False])
+    count, mu, cov = masked_moments(mask, torch.from_numpy(p), torch.from_numpy(n), K)
+    alpha = torch.full((7,), 1.3)
+    sigma, valid = sigma_points_from_moments(mu, cov, count, alpha)
+    vis, _ = visibility_weights(torch.from_numpy(p), torch.from_numpy(n), K)
+    assert torch.equal(count[mask], vis.sum(-1)[mask]) and (count[~mask] == 0).all()
+    for i in range(7):
+        if not mask[i]:
+            assert (mu[i] == 0).all() and (cov[i] == 0).all() and not valid[i]
+            continue
+        ref, ok, _, _ = np_sigma(p[i], n[i], 1.3)
+        assert bool(valid[i]) == ok
+        # pairs (mu + a_k, mu - a_k) may come in either order: compare as sets of pairs
+        got = sigma[i].double().numpy()
+        assert np.allclose(got[0], ref[0], atol=1e-5)
+        for k in range(3):
+            a, b = got[1 + 2 * k], got[2 + 2 * k]
+            ra, rb = ref[1 + 2 * k], ref[2 + 2 * k]
+            assert (np.allclose(a, ra, atol=1e-4) and np.allclose(b, rb, atol=1e-4)) or \
+                   (np.allclose(a, rb, atol=1e-4) and np.allclose(b, ra, atol=1e-4)), (i, k)
+    assert valid[[0, 2, 3]].all() and not valid[5]
+
+
+@pytest.mark.parametrize("rows", [[2], [0, 3, 5], list(range(8))])
+def test_sigma_points_masked_reset_equals_the_unmasked_one_at_the_reset_rows(rows):
+    rng = np.random.default_rng(11)
+    p, n = ellipsoid_clouds(rng, 8)
+    td = TensorDict({"points_c": torch.from_numpy(p), "normals_c": torch.from_numpy(n)}, [8])
+    outs = []
+    for masked in (False, True):
+        t = SigmaPointTransform(alpha_key="alpha", uvd_key="uvd", seed=3, masked_reset=masked)
+        t._reset(TensorDict({}, [8]), td.clone())  # the first reset allocates the state
+        mask = torch.zeros(8, dtype=torch.bool)
+        mask[rows] = True
+        outs.append(t._reset(TensorDict({"_reset": mask.unsqueeze(-1)}, [8]), td.clone()))
+    a, b = outs
+    assert torch.equal(a["alpha"], b["alpha"])  # the same draws
+    for key in ("sigma_points", "uvd"):
+        torch.testing.assert_close(b[key][rows], a[key][rows], rtol=1e-5, atol=1e-5)
+    assert torch.equal(b["sigma_valid"][rows], a["sigma_valid"][rows]) and a["sigma_valid"][rows].all()
+    ref, _, _, _ = compute_sigma_points(td["points_c"][rows], td["normals_c"][rows], a["alpha"][rows])
+    torch.testing.assert_close(b["sigma_points"][rows], ref, rtol=1e-5, atol=1e-5)
+
+
+def test_sigma_points_masked_reset_bad_value():
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match="masked_reset"):
+            SigmaPointTransform(masked_reset=bad)
+
+
+def test_reset_view_kernel_matches_the_torch_view():
+    # the env's reset view of the masked worlds (Warp) against its torch view of every world
+    from siglona.envs.view import reset_view
+
+    rng = np.random.default_rng(5)
+    n, P, B = 6, 300, 2
+    bank_p = torch.from_numpy(rng.normal(size=(B, P, 3)).astype(np.float32)) * 0.1
+    bank_n = torch.nn.functional.normalize(bank_p + 0.01, dim=-1)
+    q = torch.nn.functional.normalize(torch.randn(n, 4, generator=torch.Generator().manual_seed(0)), dim=-1)
+    from siglona.envs.rotations import quat_to_mat
+
+    M = quat_to_mat(q)
+    t = torch.tensor([[0.1 * i - 0.2, 0.05, 1.0 + 0.2 * i] for i in range(n)])
+    obj = torch.tensor([0, 1, 1, 0, 1, 0])
+    mask = torch.tensor([True, True, False, True, False, True])
+    pts, nrm, count = reset_view(mask, M, t, obj, bank_p, bank_n, K)
+    rot = lambda R, v: v[..., 0:1] * R[:, None, :, 0] + v[..., 1:2] * R[:, None, :, 1] + v[..., 2:3] * R[:, None, :, 2]  # noqa: E731
+    ref_p = rot(M, bank_p[obj]) + t[:, None]
+    ref_n = rot(M, bank_n[obj])
+    torch.testing.assert_close(pts[mask], ref_p[mask], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(nrm[mask], ref_n[mask], rtol=1e-6, atol=1e-6)
+    vis, _ = visibility_weights(ref_p, ref_n, K)
+    assert torch.equal(count[mask].long(), vis.sum(-1)[mask]) and (count[~mask] == 0).all()
+    assert (count[mask] > 0).all()
+
+
+def test_siglona_pipeline_with_masked_resets_gives_the_same_rollout():
+    # env.masked_reset=true with 8 worlds and short staggered episodes: every key of every step
+    # equals that of the same run without it (up to the kernels' rounding), through sync-free
+    # partial resets of one and of several worlds at a time
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from siglona.runner import make_env
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    envs = []
+    for masked in ("false", "true"):
+        with initialize_config_dir(config_dir=conf, version_base="1.3"):
+            cfg = compose("config", overrides=[
+                "device=cpu", "env.num_envs=8", "task.objects.variants=1", "task.episode_s=0.12",
+                "task.stagger_start=true", "env.sync_free_reset=true", f"env.masked_reset={masked}"])
+        envs.append(make_env(cfg, "cpu"))
+    assert envs[1].base_env.cfg.masked_reset
+    assert [t.masked_reset for t in envs[1].transform if type(t).__name__ == "SigmaPointTransform"] == [True]
+    gen = torch.Generator().manual_seed(2)
+    actions = [0.4 * (2 * torch.rand(8, 4, generator=gen) - 1) for _ in range(14)]
+    runs = []
+    for env in envs:
+        env.set_seed(0)
+        td, steps = env.reset(), []
+        for a in actions:
+            td.set("action", a)
+            out, td = env.step_and_maybe_reset(td)
+            steps.append(out.clone())
+        runs.append(steps)
+    ends = [int(s["next", "done"].sum()) for s in runs[0]]
+    assert any(e == 1 for e in ends) and any(e > 1 for e in ends), ends
+    for i, (a, b) in enumerate(zip(*runs)):
+        keys = a.keys(include_nested=True, leaves_only=True)
+        assert set(keys) == set(b.keys(include_nested=True, leaves_only=True))
+        for k in keys:
+            torch.testing.assert_close(b.get(k), a.get(k), rtol=1e-5, atol=1e-5, msg=lambda m: f"step {i}, {k}: {m}")
+
+
+def test_env_masked_reset_bad_value():
+    from siglona.envs.loco_manip import LocoManipConfig
+
+    for bad in (1, "yes"):
+        with pytest.raises(ValueError, match="env.masked_reset"):
+            LocoManipConfig(masked_reset=bad)
