@@ -1,7 +1,9 @@
-"""The weighted moments of the Sigma Points for the rows of a reset mask only, as one Warp kernel
-(``SigmaPointTransform(masked_reset=True)``): one thread per row; the threads of rows outside the
-mask return at once, so a partial reset that runs every step over every row (a sync-free reset)
-costs the reset rows' work only, with no host read and no data-dependent shape."""
+"""The weighted moments of the Sigma Points for the rows of a reset mask only, as two Warp kernels
+(``SigmaPointTransform(masked_reset=True)``): one thread per row and point, which adds its
+point's share into its row's sums (atomic adds); the threads of rows outside the mask return at
+once, so a partial reset that runs every step over every row (a sync-free reset) costs the reset
+rows' work only, with no host read and no data-dependent shape. The order of the adds varies, so
+the sums vary in their last bits from run to run."""
 
 from __future__ import annotations
 
@@ -30,36 +32,33 @@ def _weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: float, 
 
 
 @wp.kernel
-def _moments_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3),
-                    normals: wp.array2d(dtype=wp.vec3), fx: float, fy: float, cx: float, cy: float,
-                    width: float, height: float, near: float, tiny: float, count: wp.array(dtype=wp.int32),
-                    mu: wp.array(dtype=wp.vec3), cov: wp.array(dtype=wp.mat33)):
-    w = wp.tid()
+def _sums_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3),
+                 fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float,
+                 count: wp.array(dtype=wp.int32), total: wp.array(dtype=float), first: wp.array(dtype=wp.vec3)):
+    w, i = wp.tid()
     if mask[w] == wp.uint8(0):
         return
-    npts = points.shape[1]
-    total = float(0.0)
-    seen = int(0)
-    for i in range(npts):
-        wt = _weight(points[w, i], normals[w, i], fx, fy, cx, cy, width, height, near)
-        if wt >= 0.0:
-            total += wt
-            seen += 1
-    inv = 1.0 / wp.max(total, tiny)
-    m = wp.vec3(0.0)
-    for i in range(npts):
-        wt = _weight(points[w, i], normals[w, i], fx, fy, cx, cy, width, height, near)
-        if wt > 0.0:
-            m += (wt * inv) * points[w, i]
-    c = wp.mat33(0.0)
-    for i in range(npts):
-        wt = _weight(points[w, i], normals[w, i], fx, fy, cx, cy, width, height, near)
-        if wt > 0.0:
-            d = points[w, i] - m
-            c += wp.outer((wt * inv) * d, d)
-    count[w] = seen
-    mu[w] = m
-    cov[w] = c
+    p = points[w, i]
+    wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+    if wt >= 0.0:
+        wp.atomic_add(count, w, 1)
+        wp.atomic_add(total, w, wt)
+        wp.atomic_add(first, w, wt * p)
+
+
+@wp.kernel
+def _cov_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3),
+                fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float, tiny: float,
+                total: wp.array(dtype=float), first: wp.array(dtype=wp.vec3), cov: wp.array(dtype=wp.mat33)):
+    w, i = wp.tid()
+    if mask[w] == wp.uint8(0):
+        return
+    p = points[w, i]
+    wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+    if wt > 0.0:
+        inv = 1.0 / wp.max(total[w], tiny)
+        d = p - first[w] * inv
+        wp.atomic_add(cov, w, wp.outer((wt * inv) * d, d))
 
 
 def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, intrinsics: PinholeIntrinsics,
@@ -69,16 +68,20 @@ def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tens
     :func:`siglona.transforms.weighted_sigma_points` computes them from
     :func:`siglona.transforms.visibility_weights`: the visible count, the weighted centroid and
     the centred covariance of the normalised weights. Rows outside the mask are zeros."""
-    b = points.shape[0]
+    b, n = points.shape[0], points.shape[1]
     dev = points.device
     count = torch.zeros(b, device=dev, dtype=torch.int32)
-    mu = torch.zeros(b, 3, device=dev, dtype=torch.float32)
+    total = torch.zeros(b, device=dev, dtype=torch.float32)
+    first = torch.zeros(b, 3, device=dev, dtype=torch.float32)
     cov = torch.zeros(b, 3, 3, device=dev, dtype=torch.float32)
     K = intrinsics
     ready()
-    launch(_moments_kernel, b, [
-        wp.from_torch(mask.reshape(b).to(torch.uint8)), wp.from_torch(points.contiguous(), dtype=wp.vec3),
-        wp.from_torch(normals.contiguous(), dtype=wp.vec3), float(K.fx), float(K.fy), float(K.cx), float(K.cy),
-        float(K.width), float(K.height), float(near), float(torch.finfo(torch.float32).tiny),
-        wp.from_torch(count), wp.from_torch(mu, dtype=wp.vec3), wp.from_torch(cov, dtype=wp.mat33)], dev)
+    m = wp.from_torch(mask.reshape(b).to(torch.uint8))
+    pts, nrm = wp.from_torch(points.contiguous(), dtype=wp.vec3), wp.from_torch(normals.contiguous(), dtype=wp.vec3)
+    cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
+    tiny = float(torch.finfo(torch.float32).tiny)
+    t_wp, f_wp = wp.from_torch(total), wp.from_torch(first, dtype=wp.vec3)
+    launch(_sums_kernel, (b, n), [m, pts, nrm, *cam, wp.from_torch(count), t_wp, f_wp], dev)
+    launch(_cov_kernel, (b, n), [m, pts, nrm, *cam, tiny, t_wp, f_wp, wp.from_torch(cov, dtype=wp.mat33)], dev)
+    mu = first / total.clamp_min(tiny).unsqueeze(-1)
     return count.long(), mu, cov
