@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from _dummy_env import no_host_sync, requires_cuda
 from siglona.transforms import PinholeIntrinsics, SigmaPointTransform, compute_sigma_points, visibility_weights
 from siglona.transforms._masked import masked_moments
 from test_sigma_points import ellipsoid_clouds, np_sigma
@@ -145,3 +146,31 @@ def test_env_masked_reset_bad_value():
     for bad in (1, "yes"):
         with pytest.raises(ValueError, match="env.masked_reset"):
             LocoManipConfig(masked_reset=bad)
+
+
+@requires_cuda
+def test_masked_kernels_on_cuda_match_the_cpu_and_read_nothing_on_the_host():
+    # both kernels on a CUDA device, launched on torch's current stream, under torch's sync debug
+    # mode (a host read raises), against the same kernels on the CPU
+    from siglona.envs.view import reset_view
+
+    rng = np.random.default_rng(8)
+    p, n = ellipsoid_clouds(rng, 16)
+    pts, nrm = torch.from_numpy(p), torch.from_numpy(n)
+    mask = torch.from_numpy(rng.random(16) < 0.4)
+    M = torch.eye(3).expand(16, 3, 3).contiguous()
+    t = torch.zeros(16, 3)
+    obj = torch.from_numpy(rng.integers(0, 16, 16))
+    cpu = (masked_moments(mask, pts, nrm, K), reset_view(mask, M, t, obj, pts, nrm, K))
+    dev = torch.device("cuda")
+    args = [x.to(dev) for x in (mask, pts, nrm, M, t, obj)]
+    torch.cuda.synchronize()
+    with no_host_sync():
+        gpu = (masked_moments(args[0], args[1], args[2], K),
+               reset_view(args[0], args[3], args[4], args[5], args[1], args[2], K))
+    torch.cuda.synchronize()
+    m = mask
+    for a, b in zip(cpu[0], gpu[0]):
+        torch.testing.assert_close(b.cpu()[m], a[m], rtol=1e-4, atol=1e-6)
+    for a, b in zip(cpu[1], gpu[1]):
+        torch.testing.assert_close(b.cpu()[m], a[m], rtol=1e-5, atol=1e-6)

@@ -15,6 +15,8 @@ if [ "${TEST_S:-200}" -gt 0 ]; then  # TEST_S=0 skips it (timeout 0 would mean n
     | filt | tail -60 > $OUT/graph_test.txt
   echo "== graph test exit $? at $(el)s" >> $L
   tail -3 $OUT/graph_test.txt >> $L
+  timeout 60 python -m pytest -q -s -p no:cacheprovider tests/test_masked_reset.py -k cuda 2>&1 | filt | tail -20 > $OUT/masked_test.txt
+  echo "== masked-reset kernels' CUDA test exit $? at $(el)s" >> $L; tail -2 $OUT/masked_test.txt >> $L
 fi
 if [ "${DIAG_S:-0}" -gt 0 ]; then
   timeout ${DIAG_S} python tools/device/graph_diag.py 64 streams 2>&1 | filt | grep -v "^Warp\|^   " > $OUT/diag.txt
