@@ -99,39 +99,21 @@ def test_siglona_reset_without_forward_pass_gives_the_same_rollout():
     # Through resets of the full pipeline (env and transforms, sync-free partial resets), every
     # key of every step is the same bit for bit as with the pass, and so is the physics state;
     # what the pass computes (the bodies' positions) differs, so it is the pass that was skipped.
-    from pathlib import Path
+    from _pipeline_runs import assert_same_steps, roll, siglona_envs
 
-    from hydra import compose, initialize_config_dir
-
-    from siglona.runner import make_env
-
-    conf = str(Path(__file__).resolve().parents[1] / "conf")
-    envs = []
-    for fwd in ("true", "false"):
-        with initialize_config_dir(config_dir=conf, version_base="1.3"):
-            cfg = compose("config", overrides=[
-                "device=cpu", "env.num_envs=4", "task.objects.variants=1", "task.episode_s=0.1",
-                "task.stagger_start=true", "env.sync_free_reset=true", f"task.reset_forward={fwd}"])
-        envs.append(make_env(cfg, "cpu"))
+    envs = siglona_envs([[f"task.reset_forward={fwd}"] for fwd in ("true", "false")], 4, 0.1)
     assert [e.base_env.base.reset_forward for e in envs] == [True, False]
-    gen = torch.Generator().manual_seed(1)
-    actions = [0.4 * (2 * torch.rand(4, 4, generator=gen) - 1) for _ in range(12)]
     runs = []
     for env in envs:
-        env.set_seed(0)
-        td, steps = env.reset(), []
-        for a in actions:
-            td.set("action", a)
-            out, td = env.step_and_maybe_reset(td)
-            steps.append(out.clone())
+        steps = roll(env, 12, seed=1)
         sim = env.base_env.base.go2.sim
         runs.append((steps, sim.qpos.clone(), sim.qvel.clone(), sim.xpos.clone()))
     (steps_a, qpos_a, qvel_a, xpos_a), (steps_b, qpos_b, qvel_b, xpos_b) = runs
     assert sum(int(s["next", "done"].sum()) for s in steps_a) >= 4  # resets happened
-    for i, (a, b) in enumerate(zip(steps_a, steps_b)):
-        keys = a.keys(include_nested=True, leaves_only=True)
-        assert set(keys) == set(b.keys(include_nested=True, leaves_only=True))
-        for k in keys:
-            assert torch.equal(a.get(k), b.get(k)), f"step {i}: {k}"
+
+    def equal(x, y, msg):
+        assert torch.equal(x, y), msg
+
+    assert_same_steps(steps_a, steps_b, equal)
     assert torch.equal(qpos_a, qpos_b) and torch.equal(qvel_a, qvel_b)
     assert not torch.equal(xpos_a, xpos_b)

@@ -104,40 +104,19 @@ def test_siglona_pipeline_with_masked_resets_gives_the_same_rollout():
     # env.masked_reset=true with 8 worlds and short staggered episodes: every key of every step
     # equals that of the same run without it (up to the kernels' rounding), through sync-free
     # partial resets of one and of several worlds at a time
-    from pathlib import Path
+    from _pipeline_runs import assert_same_steps, roll, siglona_envs
 
-    from hydra import compose, initialize_config_dir
-
-    from siglona.runner import make_env
-
-    conf = str(Path(__file__).resolve().parents[1] / "conf")
-    envs = []
-    for masked in ("false", "true"):
-        with initialize_config_dir(config_dir=conf, version_base="1.3"):
-            cfg = compose("config", overrides=[
-                "device=cpu", "env.num_envs=8", "task.objects.variants=1", "task.episode_s=0.12",
-                "task.stagger_start=true", "env.sync_free_reset=true", f"env.masked_reset={masked}"])
-        envs.append(make_env(cfg, "cpu"))
+    envs = siglona_envs([[f"env.masked_reset={m}"] for m in ("false", "true")], 8, 0.12)
     assert envs[1].base_env.cfg.masked_reset
     assert [t.masked_reset for t in envs[1].transform if type(t).__name__ == "SigmaPointTransform"] == [True]
-    gen = torch.Generator().manual_seed(2)
-    actions = [0.4 * (2 * torch.rand(8, 4, generator=gen) - 1) for _ in range(14)]
-    runs = []
-    for env in envs:
-        env.set_seed(0)
-        td, steps = env.reset(), []
-        for a in actions:
-            td.set("action", a)
-            out, td = env.step_and_maybe_reset(td)
-            steps.append(out.clone())
-        runs.append(steps)
+    runs = [roll(env, 14, seed=2) for env in envs]
     ends = [int(s["next", "done"].sum()) for s in runs[0]]
     assert any(e == 1 for e in ends) and any(e > 1 for e in ends), ends
-    for i, (a, b) in enumerate(zip(*runs)):
-        keys = a.keys(include_nested=True, leaves_only=True)
-        assert set(keys) == set(b.keys(include_nested=True, leaves_only=True))
-        for k in keys:
-            torch.testing.assert_close(b.get(k), a.get(k), rtol=1e-5, atol=1e-5, msg=lambda m: f"step {i}, {k}: {m}")
+
+    def close(x, y, msg):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5, msg=lambda m: f"{msg}: {m}")
+
+    assert_same_steps(runs[0], runs[1], close)
 
 
 def test_env_masked_reset_bad_value():
