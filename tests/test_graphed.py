@@ -211,7 +211,8 @@ def _build(extra=(), with_parts=False):
 
 
 @pytest.mark.parametrize("extra", [["perception.history.compile=false"], ["perception.history.compile=true"],
-                                   ["perception=kf5hz"]], ids=["sim50", "sim50-history-compiled", "kf5hz"])
+                                   ["perception=kf5hz"], ["env.masked_reset=true"]],
+                         ids=["sim50", "sim50-history-compiled", "kf5hz", "sim50-masked-reset"])
 def test_rollouts_with_the_hand_over_equal_a_plain_loop(extra):
     """Three batches of the collector's eager rollout (the state handed back into the tensors of
     the batch before, as a replay needs) against 24 steps of a plain loop, bitwise; and the
