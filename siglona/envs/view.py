@@ -4,8 +4,8 @@ A sync-free partial reset (``siglona.envs.batched.SyncFreeReset``) runs every st
 world and keeps the result of the worlds that ended only. Its observation's costly part is the
 object's cloud in the camera frame ([N, P, 3] points and normals, P = 1000) and the count of its
 visible points: computed in torch, that is the work of the step's own view a second time, every
-step. :func:`reset_view` launches one thread per world and point; the threads of worlds outside
-the mask return at once, so a step with a few resets costs a few worlds' work, with no host read
+step. :func:`reset_view` launches one thread per world and 32 points; the threads of worlds
+outside the mask return at once, so a step with a few resets costs a few worlds' work, with no host read
 and no data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``.
 """
 
@@ -29,27 +29,37 @@ def _finite(v: wp.vec3) -> wp.vec3:
     return out
 
 
+CHUNK = 32  # points a thread computes: a launch of worlds x P / 32 threads, most of which exit at once
+
+
 @wp.kernel
 def _view_kernel(mask: wp.array(dtype=wp.uint8), rot: wp.array(dtype=wp.mat33), shift: wp.array(dtype=wp.vec3),
                  obj: wp.array(dtype=wp.int32), bank_points: wp.array2d(dtype=wp.vec3),
                  bank_normals: wp.array2d(dtype=wp.vec3), fx: float, fy: float, cx: float, cy: float,
                  width: float, height: float, near: float, points: wp.array2d(dtype=wp.vec3),
                  normals: wp.array2d(dtype=wp.vec3), count: wp.array(dtype=wp.int32)):
-    w, i = wp.tid()
+    w, c = wp.tid()
     if mask[w] == wp.uint8(0):
         return
     o = obj[w]
     M = rot[w]
-    p = _finite(M * bank_points[o, i] + shift[w])
-    n = _finite(M * bank_normals[o, i])
-    points[w, i] = p
-    normals[w, i] = n
-    z = p[2]
-    zs = wp.max(z, near)
-    u = fx * p[0] / zs + cx
-    v = fy * p[1] / zs + cy
-    if wp.dot(n, p) < 0.0 and z > near and u >= 0.0 and u < width and v >= 0.0 and v < height:
-        wp.atomic_add(count, w, 1)
+    t = shift[w]
+    npts = points.shape[1]
+    seen = int(0)
+    for j in range(CHUNK):
+        i = c * CHUNK + j
+        if i < npts:
+            p = _finite(M * bank_points[o, i] + t)
+            n = _finite(M * bank_normals[o, i])
+            points[w, i] = p
+            normals[w, i] = n
+            z = p[2]
+            zs = wp.max(z, near)
+            u = fx * p[0] / zs + cx
+            v = fy * p[1] / zs + cy
+            if wp.dot(n, p) < 0.0 and z > near and u >= 0.0 and u < width and v >= 0.0 and v < height:
+                seen += 1
+    wp.atomic_add(count, w, seen)
 
 
 def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: torch.Tensor,
@@ -69,7 +79,7 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
     count = torch.zeros(n, device=dev, dtype=torch.int32)
     K = intrinsics
     ready()
-    launch(_view_kernel, (n, p), [
+    launch(_view_kernel, (n, (p + CHUNK - 1) // CHUNK), [
         wp.from_torch(mask.reshape(n).to(torch.uint8)), wp.from_torch(rot.contiguous(), dtype=wp.mat33),
         wp.from_torch(shift.contiguous(), dtype=wp.vec3), wp.from_torch(obj.to(torch.int32)),
         wp.from_torch(bank_points.contiguous(), dtype=wp.vec3), wp.from_torch(bank_normals.contiguous(), dtype=wp.vec3),

@@ -1,7 +1,6 @@
 """The weighted moments of the Sigma Points for the rows of a reset mask only, as two Warp kernels
-(``SigmaPointTransform(masked_reset=True)``): one thread per row and point, which adds its
-point's share into its row's sums (atomic adds); the threads of rows outside the mask return at
-once, so a partial reset that runs every step over every row (a sync-free reset) costs the reset
+(``SigmaPointTransform(masked_reset=True)``): one thread per row and 32 points, which adds their
+share into its row's sums (atomic adds); the threads of rows outside the mask return at once, so a partial reset that runs every step over every row (a sync-free reset) costs the reset
 rows' work only, with no host read and no data-dependent shape. The order of the adds varies, so
 the sums vary in their last bits from run to run."""
 
@@ -31,34 +30,54 @@ def _weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: float, 
     return -1.0
 
 
+CHUNK = 32  # points a thread adds up: a launch of rows x P / 32 threads, most of which exit at once
+
+
 @wp.kernel
 def _sums_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3),
                  fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float,
                  count: wp.array(dtype=wp.int32), total: wp.array(dtype=float), first: wp.array(dtype=wp.vec3)):
-    w, i = wp.tid()
+    w, c = wp.tid()
     if mask[w] == wp.uint8(0):
         return
-    p = points[w, i]
-    wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
-    if wt >= 0.0:
-        wp.atomic_add(count, w, 1)
-        wp.atomic_add(total, w, wt)
-        wp.atomic_add(first, w, wt * p)
+    npts = points.shape[1]
+    seen = int(0)
+    tot = float(0.0)
+    s = wp.vec3(0.0)
+    for j in range(CHUNK):
+        i = c * CHUNK + j
+        if i < npts:
+            p = points[w, i]
+            wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+            if wt >= 0.0:
+                seen += 1
+                tot += wt
+                s += wt * p
+    wp.atomic_add(count, w, seen)
+    wp.atomic_add(total, w, tot)
+    wp.atomic_add(first, w, s)
 
 
 @wp.kernel
 def _cov_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3),
                 fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float, tiny: float,
                 total: wp.array(dtype=float), first: wp.array(dtype=wp.vec3), cov: wp.array(dtype=wp.mat33)):
-    w, i = wp.tid()
+    w, c = wp.tid()
     if mask[w] == wp.uint8(0):
         return
-    p = points[w, i]
-    wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
-    if wt > 0.0:
-        inv = 1.0 / wp.max(total[w], tiny)
-        d = p - first[w] * inv
-        wp.atomic_add(cov, w, wp.outer((wt * inv) * d, d))
+    npts = points.shape[1]
+    inv = 1.0 / wp.max(total[w], tiny)
+    m = first[w] * inv
+    acc = wp.mat33(0.0)
+    for j in range(CHUNK):
+        i = c * CHUNK + j
+        if i < npts:
+            p = points[w, i]
+            wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+            if wt > 0.0:
+                d = p - m
+                acc += wp.outer((wt * inv) * d, d)
+    wp.atomic_add(cov, w, acc)
 
 
 def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, intrinsics: PinholeIntrinsics,
@@ -81,7 +100,8 @@ def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tens
     cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
     tiny = float(torch.finfo(torch.float32).tiny)
     t_wp, f_wp = wp.from_torch(total), wp.from_torch(first, dtype=wp.vec3)
-    launch(_sums_kernel, (b, n), [m, pts, nrm, *cam, wp.from_torch(count), t_wp, f_wp], dev)
-    launch(_cov_kernel, (b, n), [m, pts, nrm, *cam, tiny, t_wp, f_wp, wp.from_torch(cov, dtype=wp.mat33)], dev)
+    chunks = (n + CHUNK - 1) // CHUNK
+    launch(_sums_kernel, (b, chunks), [m, pts, nrm, *cam, wp.from_torch(count), t_wp, f_wp], dev)
+    launch(_cov_kernel, (b, chunks), [m, pts, nrm, *cam, tiny, t_wp, f_wp, wp.from_torch(cov, dtype=wp.mat33)], dev)
     mu = first / total.clamp_min(tiny).unsqueeze(-1)
     return count.long(), mu, cov
