@@ -5,16 +5,16 @@ world and keeps the result of the worlds that ended only. Its observation's cost
 object's cloud in the camera frame ([N, P, 3] points and normals, P = 1000) and the count of its
 visible points: computed in torch, that is the work of the step's own view a second time, every
 step. :func:`reset_view` launches one thread per world and 32 points; the threads of worlds
-outside the mask return at once, so a step with a few resets costs a few worlds' work, with no host read
-and no data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``.
+outside the mask return at once, so a step with a few resets costs a few worlds' work, with no
+host read and no data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``.
 """
-
 from __future__ import annotations
 
 import torch
 import warp as wp
 
 from ..transforms._geometry import PinholeIntrinsics
+from ..transforms._masked import visible_weight
 from ..warp_launch import launch, ready
 
 __all__ = ["reset_view"]
@@ -53,11 +53,7 @@ def _view_kernel(mask: wp.array(dtype=wp.uint8), rot: wp.array(dtype=wp.mat33), 
             n = _finite(M * bank_normals[o, i])
             points[w, i] = p
             normals[w, i] = n
-            z = p[2]
-            zs = wp.max(z, near)
-            u = fx * p[0] / zs + cx
-            v = fy * p[1] / zs + cy
-            if wp.dot(n, p) < 0.0 and z > near and u >= 0.0 and u < width and v >= 0.0 and v < height:
+            if visible_weight(p, n, fx, fy, cx, cy, width, height, near) >= 0.0:
                 seen += 1
     wp.atomic_add(count, w, seen)
 

@@ -1,9 +1,9 @@
 """The weighted moments of the Sigma Points for the rows of a reset mask only, as two Warp kernels
 (``SigmaPointTransform(masked_reset=True)``): one thread per row and 32 points, which adds their
-share into its row's sums (atomic adds); the threads of rows outside the mask return at once, so a partial reset that runs every step over every row (a sync-free reset) costs the reset
-rows' work only, with no host read and no data-dependent shape. The order of the adds varies, so
-the sums vary in their last bits from run to run."""
-
+share into its row's sums (atomic adds); the threads of rows outside the mask return at once, so
+a partial reset that runs every step over every row (a sync-free reset) costs the reset rows'
+work only, with no host read and no data-dependent shape. The order of the adds varies, so the
+sums vary in their last bits from run to run."""
 from __future__ import annotations
 
 import torch
@@ -12,12 +12,12 @@ import warp as wp
 from siglona.transforms._geometry import PinholeIntrinsics
 from siglona.warp_launch import launch, ready
 
-__all__ = ["masked_moments"]
+__all__ = ["masked_moments", "visible_weight"]
 
 
 @wp.func
-def _weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: float, width: float, height: float,
-            near: float) -> float:
+def visible_weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: float, width: float,
+                   height: float, near: float) -> float:
     """The solid-angle weight of a visible point, -1 for a point not seen (visibility_weights)."""
     z = p[2]
     zs = wp.max(z, near)
@@ -48,7 +48,7 @@ def _sums_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec
         i = c * CHUNK + j
         if i < npts:
             p = points[w, i]
-            wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+            wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
             if wt >= 0.0:
                 seen += 1
                 tot += wt
@@ -73,7 +73,7 @@ def _cov_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3
         i = c * CHUNK + j
         if i < npts:
             p = points[w, i]
-            wt = _weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+            wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
             if wt > 0.0:
                 d = p - m
                 acc += wp.outer((wt * inv) * d, d)

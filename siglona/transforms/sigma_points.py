@@ -156,7 +156,7 @@ class SigmaPointTransform(PerceptionTransform):
             default inductor mode): its ~250 small ops become a few fused kernels. The first
             call compiles (seconds); a new batch or cloud size compiles again.
         masked_reset: a partial reset computes the visible-weighted moments of the reset rows
-            only, in one Warp kernel whose threads of the other rows return at once
+            only, in two Warp kernels whose threads of the other rows return at once
             (``siglona.transforms._masked.masked_moments``; one flat batch dimension, float32), for
             resets that run every step over every row (a sync-free reset). The same Sigma Points
             up to the rounding of another summation; rows outside the mask, which a partial
