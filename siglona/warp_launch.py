@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-__all__ = ["wp_device", "warp_stream", "launch", "ready"]
+__all__ = ["wp_device", "warp_stream", "launch"]
 
 
 def wp_device(device: torch.device) -> str:
@@ -29,19 +29,9 @@ def warp_stream(ts: "torch.cuda.Stream"):
     return w
 
 
-_READY = False
-
-
-def ready() -> None:
-    """Warp initialised (once; ``wp.from_torch`` needs it)."""
-    global _READY
-    if not _READY:
-        wp.init()
-        _READY = True
-
-
 def launch(kernel, dim, inputs: list, device: torch.device) -> None:
-    """``wp.launch(kernel, dim, inputs)`` on ``device``: torch's current stream on CUDA."""
+    """``wp.launch(kernel, dim, inputs)`` on ``device``: torch's current stream on CUDA. The
+    inputs' ``wp.from_torch`` needs Warp initialised first (``wp.init()``, a no-op after the first)."""
     device = torch.device(device)
     if device.type == "cuda":
         wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device(device),

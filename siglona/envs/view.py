@@ -15,7 +15,7 @@ import warp as wp
 
 from ..transforms._geometry import PinholeIntrinsics
 from ..transforms._masked import visible_weight
-from ..warp_launch import launch, ready
+from ..warp_launch import launch
 
 __all__ = ["reset_view"]
 
@@ -74,7 +74,7 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
     normals = torch.empty_like(points)
     count = torch.zeros(n, device=dev, dtype=torch.int32)
     K = intrinsics
-    ready()
+    wp.init()
     launch(_view_kernel, (n, (p + CHUNK - 1) // CHUNK), [
         wp.from_torch(mask.reshape(n).to(torch.uint8)), wp.from_torch(rot.contiguous(), dtype=wp.mat33),
         wp.from_torch(shift.contiguous(), dtype=wp.vec3), wp.from_torch(obj.to(torch.int32)),

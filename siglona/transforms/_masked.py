@@ -10,7 +10,7 @@ import torch
 import warp as wp
 
 from siglona.transforms._geometry import PinholeIntrinsics
-from siglona.warp_launch import launch, ready
+from siglona.warp_launch import launch
 
 __all__ = ["masked_moments", "visible_weight"]
 
@@ -94,7 +94,7 @@ def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tens
     first = torch.zeros(b, 3, device=dev, dtype=torch.float32)
     cov = torch.zeros(b, 3, 3, device=dev, dtype=torch.float32)
     K = intrinsics
-    ready()
+    wp.init()
     m = wp.from_torch(mask.reshape(b).to(torch.uint8))
     pts, nrm = wp.from_torch(points.contiguous(), dtype=wp.vec3), wp.from_torch(normals.contiguous(), dtype=wp.vec3)
     cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
