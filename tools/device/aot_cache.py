@@ -38,7 +38,9 @@ def _envs(controller: str):
     common = ["device=cpu", "env.num_envs=4"]
     with initialize_config_dir(str(ROOT / "conf"), version_base=None):
         yield make_env(compose("config", ["task=locomotion", *common]), "cpu")
-        yield make_env(compose("config", ["+experiment=siglona", f"task.controller={controller}", *common]), "cpu")
+        # env.masked_reset: its reset-view and Sigma Point kernels are Warp modules of their own
+        yield make_env(compose("config", ["+experiment=siglona", f"task.controller={controller}",
+                                          "env.masked_reset=true", *common]), "cpu")
 
 
 def staged_versions(p4: Path) -> dict[str, str]:
