@@ -31,6 +31,8 @@ class OpCounter(TorchDispatchMode):
         super().__init__()
         self.total = 0
         self.where = collections.Counter()
+        self.bytes = 0  # bytes of the ops' outputs (not of views or empty allocations): what they write
+        self.bytes_where = collections.Counter()
 
     @classmethod
     def ignore_compile_internals(cls) -> bool:
@@ -40,8 +42,15 @@ class OpCounter(TorchDispatchMode):
         self.total += 1
         frames = [f for f in traceback.extract_stack(limit=40)
                   if "/siglona/" in f.filename and "site-packages" not in f.filename]
-        self.where[f"{frames[-1].filename.split('/siglona/')[-1]}:{frames[-1].name}" if frames else "torchrl / tensordict"] += 1
-        return func(*args, **(kwargs or {}))
+        where = f"{frames[-1].filename.split('/siglona/')[-1]}:{frames[-1].name}" if frames else "torchrl / tensordict"
+        self.where[where] += 1
+        out = func(*args, **(kwargs or {}))
+        writes_nothing = func.is_view or func.name().startswith("aten::empty")  # a view, an allocation
+        written = 0 if writes_nothing else sum(
+            t.numel() * t.element_size() for t in torch.utils._pytree.tree_leaves(out) if isinstance(t, torch.Tensor))
+        self.bytes += written
+        self.bytes_where[where] += written
+        return out
 
 
 def count(fn):
@@ -54,6 +63,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--top", type=int, default=8)
     ap.add_argument("--num-envs", type=int, default=64)
+    ap.add_argument("--bytes", action="store_true",
+                    help="also the bytes that the ops write (their outputs), by source: on a GPU the step's "
+                         "kernels are bound by memory, so this is a measure of their work (eager ops only)")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="config overrides of the SigLoMa task")
     args = ap.parse_args()
     from hydra import compose, initialize_config_dir
@@ -104,11 +116,20 @@ def main():
     print("|---|---|---|---|---|")
     for task, step, reset, act, upd in rows:
         print(f"| {task} | {step.total} | {reset.total} | {act.total} | {upd.total} |")
+    if args.bytes:
+        print(f"\nMB written by the ops ({args.num_envs} worlds)")
+        print("| task | env step (with transforms) | partial reset (half the worlds) | policy forward "
+              "| PPO minibatch |")
+        print("|---|---|---|---|---|")
+        for task, *cs in rows:
+            print(f"| {task} | " + " | ".join(f"{c.bytes / 1e6:.2f}" for c in cs) + " |")
     for task, step, reset, _, _ in rows:
         for name, c in (("env step", step), ("partial reset", reset)):
             print(f"\n{task} {name}, top sources:")
-            for where, n in c.where.most_common(args.top):
-                print(f"  {n:5d}  {where}")
+            top = c.bytes_where.most_common(args.top) if args.bytes else c.where.most_common(args.top)
+            for where, _ in top:
+                mb = f"  {c.bytes_where[where] / 1e6:8.2f} MB" if args.bytes else ""
+                print(f"  {c.where[where]:5d}{mb}  {where}")
 
 
 if __name__ == "__main__":

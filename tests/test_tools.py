@@ -1,5 +1,5 @@
-"""The tools: tools/device/pack.py (checkpoints into tars under the returned-file limit) and
-tools/failure_modes.py (how table 1's trials end)."""
+"""The tools: tools/device/pack.py (checkpoints into tars under the returned-file limit),
+tools/failure_modes.py (how table 1's trials end) and benchmarks/op_counts.py's counter."""
 
 import importlib.util
 import tarfile
@@ -10,11 +10,32 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _pack():
-    spec = importlib.util.spec_from_file_location("pack", ROOT / "tools" / "device" / "pack.py")
+def _load(name, path):
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _pack():
+    return _load("pack", ROOT / "tools" / "device" / "pack.py")
+
+
+def test_op_counter_counts_ops_and_the_bytes_they_write():
+    import torch
+
+    oc = _load("op_counts", ROOT / "benchmarks" / "op_counts.py")
+    x = torch.ones(10, 3)  # made outside the counter
+    with oc.OpCounter() as c:
+        y = x * 2.0  # 30 float32: 120 bytes
+        z = y.to(torch.float64).sum(dim=1)  # 30 float64 (240 bytes), then 10 (80 bytes)
+        values, idx = torch.max(z.view(2, 5), dim=1)  # 2 float64 and 2 int64: 32 bytes
+        torch.empty(100)
+    assert c.total == 6  # mul, _to_copy, sum, view, max, empty
+    assert c.bytes == 120 + 240 + 80 + 32  # the view and the allocation write nothing
+    assert c.where["torchrl / tensordict"] == 6  # no siglona function on the stack
+    assert sum(c.bytes_where.values()) == c.bytes and sum(c.where.values()) == c.total
+    assert values.tolist() == [2.0 * 3] * 2 and idx.tolist() == [0, 0]
 
 
 def test_pack_keeps_whole_files_under_the_limit(tmp_path):
