@@ -9,6 +9,12 @@ loop over the parameters, on CUDA they use foreach / fused kernels). Runs on the
 ``--set`` passes config overrides to the SigLoMa task. With compiled parts (``task.compile=true``,
 ``perception.sigma.compile=true``, ...; the CUDA defaults are the first two) the compiled functions
 run compiled and only the ops dispatched outside them count, i.e. what stays eager on a GPU.
+
+``--bytes`` also sums the bytes that the ops write (their outputs; views and empty allocations
+write nothing), by source. Once the step runs as a CUDA graph its launches cost little and the
+elementwise kernels of the perception are bound by memory, so this is a measure of their work that
+needs no GPU. Warp kernels (the physics, ``env.masked_reset``'s kernels) are not torch ops and are
+not counted, and a compiled GPU step fuses much of what the eager ops write.
 """
 
 from __future__ import annotations
@@ -64,8 +70,7 @@ def main():
     ap.add_argument("--top", type=int, default=8)
     ap.add_argument("--num-envs", type=int, default=64)
     ap.add_argument("--bytes", action="store_true",
-                    help="also the bytes that the ops write (their outputs), by source: on a GPU the step's "
-                         "kernels are bound by memory, so this is a measure of their work (eager ops only)")
+                    help="also the bytes that the eager ops write (their outputs), by source")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="config overrides of the SigLoMa task")
     args = ap.parse_args()
     from hydra import compose, initialize_config_dir
