@@ -33,8 +33,5 @@ def launch(kernel, dim, inputs: list, device: torch.device) -> None:
     """``wp.launch(kernel, dim, inputs)`` on ``device``: torch's current stream on CUDA. The
     inputs' ``wp.from_torch`` needs Warp initialised first (``wp.init()``, a no-op after the first)."""
     device = torch.device(device)
-    if device.type == "cuda":
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device(device),
-                  stream=warp_stream(torch.cuda.current_stream(device)))
-    else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")
+    stream = warp_stream(torch.cuda.current_stream(device)) if device.type == "cuda" else None
+    wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device(device), stream=stream)

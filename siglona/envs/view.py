@@ -14,7 +14,7 @@ import torch
 import warp as wp
 
 from ..transforms._geometry import PinholeIntrinsics
-from ..transforms._masked import visible_weight
+from ..transforms._masked import CHUNK, visible_weight
 from ..warp_launch import launch
 
 __all__ = ["reset_view"]
@@ -27,9 +27,6 @@ def _finite(v: wp.vec3) -> wp.vec3:
         if not wp.isfinite(v[k]):
             out[k] = 0.0
     return out
-
-
-CHUNK = 32  # points a thread computes: a launch of worlds x P / 32 threads, most of which exit at once
 
 
 @wp.kernel
