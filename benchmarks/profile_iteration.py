@@ -7,6 +7,15 @@ GPU's busy share (kernel time / wall: far below 100 % means the region waits on 
 Python, not on arithmetic), kernel launches per call, and the top ops by time. Run on a GPU:
 
     python benchmarks/profile_iteration.py --num-envs 16384 [--compile] [--json out.json]
+
+Each region's kernels are also summed by kind: the physics (the Warp kernels of the region
+``physics``, ``decimation`` x ``mjw.step`` of the bench's own model, which the ratio of
+``siglona.bench`` divides by), other Warp kernels (the partial reset's, ``env.masked_reset``'s),
+Triton (``torch.compile``'d code) and the rest (ATen, cuBLAS, copies): the kernels that are not
+physics are what a collection at 0.6x of the physics may add. ``--json`` keeps every kernel of every
+region (name, launches and ms per call). With ``algo.cudagraph_rollout`` the graphed rollout is
+the collector that training makes (``PPO.make_collector``: the policy compiled under
+``algo.compile_policy``, as the bench's ``_compile`` rows do).
 """
 
 from __future__ import annotations
@@ -44,10 +53,32 @@ def measure(fn, calls: int, device, top: int = 8):
     kernel_s = sum(e.self_device_time_total for e in gpu) / 1e6 / calls
     launches = sum(e.count for e in gpu) / calls
     by_time = sorted(gpu or events, key=lambda e: -(e.self_device_time_total if gpu else e.self_cpu_time_total))
-    tops = [(e.key[:100], (e.self_device_time_total if gpu else e.self_cpu_time_total) / 1e3 / calls, e.count / calls)
-            for e in by_time[:top]]
+    rows = [(e.key, (e.self_device_time_total if gpu else e.self_cpu_time_total) / 1e3 / calls, e.count / calls)
+            for e in by_time]
     return {"wall_ms": wall * 1e3, "kernel_ms": kernel_s * 1e3, "busy": kernel_s / wall if wall else 0.0,
-            "launches": launches, "top": tops}
+            "launches": launches, "top": [(k[:100], ms, n) for k, ms, n in rows[:top]],
+            "kernels": rows if gpu else []}
+
+
+KINDS = ("physics", "other Warp", "Triton", "ATen, cuBLAS, copies")
+
+
+def kind(name: str, physics: set) -> str:
+    """Which of :data:`KINDS` a kernel of this name is (``physics``: the names of the physics region)."""
+    if name in physics:
+        return KINDS[0]
+    if name.endswith("_cuda_kernel_forward") or name.startswith("memset32"):  # Warp's kernels and its memset
+        return KINDS[1]
+    return KINDS[2] if name.startswith("triton_") else KINDS[3]
+
+
+def by_kind(kernels, physics: set) -> dict:
+    """``{kind: (ms, launches)}`` per call of a region's ``kernels`` rows."""
+    out = {k: [0.0, 0.0] for k in KINDS}
+    for name, ms, n in kernels:
+        out[kind(name, physics)][0] += ms
+        out[kind(name, physics)][1] += n
+    return {k: tuple(v) for k, v in out.items()}
 
 
 def main(argv=None):
@@ -102,6 +133,10 @@ def main(argv=None):
             td = actor(loop["td"])
             _, loop["td"] = env.step_and_maybe_reset(td)
 
+    def partial_reset():  # the collector step's partial reset alone (every step with env.sync_free_reset)
+        with torch.no_grad():
+            env.maybe_reset(loop["td"].clone(False))
+
     rollout = {}
 
     def collect():
@@ -126,10 +161,21 @@ def main(argv=None):
     def collect_graphed():  # algo.cudagraph_rollout: one replay of the captured batch
         graphed["col"].next_batch()
 
+    from siglona.envs.robot import RobotConfig, build_go2_model
+    from siglona.envs.sim import SimConfig, WarpSim
+
+    # the bench's physics row: its own model and sim (graph-captured mjw.step x decimation)
+    sim = WarpSim(build_go2_model(RobotConfig()), SimConfig(nworld=n, device=dev))
+
+    def physics():  # the physics of one batch
+        for _ in range(algo.steps_per_env):
+            sim.step()
+
     for _ in range(5):  # first episodes end staggered: from here on worlds reset every step
         collector_step()
-    regions = [("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
-               ("collector step, resets", collector_step, 10),
+    regions = [(f"physics of {algo.steps_per_env} steps", physics, 5),
+               ("env step + transforms", env_step, 10), ("policy forward", policy_forward, 10),
+               ("collector step, resets", collector_step, 10), ("partial reset", partial_reset, 10),
                (f"rollout of {algo.steps_per_env} steps", collect, 2), ("GAE (one batch)", gae, 3),
                ("PPO update (one batch)", update, 2)]
     if algo.cudagraph_update:  # the label says whether the graph was captured (known after the rollout)
@@ -137,7 +183,8 @@ def main(argv=None):
     if algo.cudagraph_rollout:
         from siglona.graphed import GraphedCollector
 
-        col = graphed["col"] = GraphedCollector(env, actor, algo.steps_per_env)
+        col = graphed["col"] = ppo.make_collector()  # as training collects (algo.compile_policy too)
+        assert isinstance(col, GraphedCollector)
         for _ in range(col.warmup + 1):  # the eager warm-up, then the capture and its first replay
             col.next_batch()
         state_graph = "captured" if col.captured else "capture failed: eager"
@@ -153,6 +200,16 @@ def main(argv=None):
         r = measure(fn, calls, dev, args.top)
         out["regions"][label] = r
         print(f"{label:<26}{r['wall_ms']:>10.2f}{r['kernel_ms']:>15.2f}{r['busy']:>9.0%}{r['launches']:>10.0f}", flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=2))
+    phys = {k for k, _, _ in out["regions"][regions[0][0]]["kernels"]}
+    if phys:
+        print("\nGPU kernel ms (launches) per call by kind: physics (the kernels of the physics region), "
+              "other Warp, Triton, the rest")
+        print(f"{'region':<34}" + "".join(f"{k:>24}" for k in KINDS))
+        for label, r in out["regions"].items():
+            r["by_kind"] = by_kind(r["kernels"], phys)
+            print(f"{label:<34}" + "".join(f"{ms:>14.2f} ({cnt:>6.0f})" for ms, cnt in r["by_kind"].values()))
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=2))
     for label, r in out["regions"].items():

@@ -13,7 +13,9 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 * ``siglona_collect``/``siglona_ppo``  collection with the SigLoMa policy / a full PPO iteration
 * ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true`` and
   ``algo.compile_policy=true`` (``--iterations`` should then be >= 3: the first ones compile and
-  record the CUDA graphs); ``*_collect_compile``: the collection of those iterations
+  record the CUDA graphs); ``*_collect_compile``: the collection of those iterations. An
+  ``algo.compile_policy`` of ``--set`` holds in every row (``--set algo.compile_policy=false``
+  times the compiled loss with the policy as training runs it by default)
 
 The SigLoMa rows use the task's defaults, so on CUDA its step after the physics is compiled
 (``task.compile: null``); ``--set task.compile=false`` times the eager step.
@@ -121,8 +123,10 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
 
     variants = [("", False)] if rows & {f"{task}_collect", f"{task}_ppo"} else []
     variants += [("_compile", True)] if rows & {f"{task}_ppo_compile", f"{task}_collect_compile"} else []
+    policy_set = any(o.split("=", 1)[0].lstrip("+~") == "algo.compile_policy" for o in overrides)
     for suffix, compiled in variants:
-        algo.compile = algo.compile_policy = compiled
+        algo.compile = compiled
+        algo.compile_policy = bool(cfg.algo.compile_policy) if policy_set else compiled
         with tempfile.TemporaryDirectory() as tmp:
             # PPO's one line per iteration (fps, collect_fps) on stdout as it comes, so that a run cut
             # short keeps what it measured (a progress bar instead where stderr is a terminal)

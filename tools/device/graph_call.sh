@@ -32,7 +32,7 @@ ROWS=${ROWS:-"physics siglona_collect_compile siglona_ppo_compile"} ITERS=${ITER
 mkdir -p $OUT/options && for f in /tmp/options/*.txt; do [ -f "$f" ] && tail -c 20000 "$f" > $OUT/options/$(basename "$f"); done
 grep -hs "cudagraph_rollout\|cudagraph_update\|Warning" /tmp/options/*.txt | sort | uniq -c | head -20 >> $L
 if [ "${PROFILE_S:-190}" -gt 0 ]; then
-  timeout ${PROFILE_S:-190} python benchmarks/profile_iteration.py --num-envs $NWORLD --compile --top 30 \
+  timeout ${PROFILE_S:-190} python benchmarks/profile_iteration.py --num-envs $NWORLD --compile --top 30 --json $OUT/profile.json \
     --set $EVERY ${PROFILE_SET:-} 2>&1 | filt \
     | grep -v '^Warp\|^   [A-Z]\|^     ["/]' > $OUT/profile.txt  # not Warp's banner (the top ops' lines are indented too)
   echo "== profile exit $? at $(el)s" >> $L
