@@ -84,10 +84,11 @@ class PerceptionConfig:
 
 
 def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0, device=None,
-                          masked_reset: bool = False) -> list:
+                          masked_reset: bool = False, warp_step: bool = False) -> list:
     """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period, for
     an env on ``device`` (which decides ``sigma.compile: null``); ``masked_reset``: the Sigma
-    Points' partial reset of the reset rows only (``env.masked_reset``)."""
+    Points' partial reset of the reset rows only (``env.masked_reset``); ``warp_step``: their
+    step's moments in one Warp kernel (``env.warp_perception``)."""
     from .transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
                              PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
 
@@ -97,7 +98,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
     K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
     ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
                               min_visible=pcfg.sigma.min_visible, seed=seed, compile=compile_sigma,
-                              masked_reset=masked_reset)]
+                              masked_reset=masked_reset, warp_step=warp_step)]
     nc = pcfg.noise
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
@@ -137,12 +138,13 @@ def make_siglona_env(cfg, device: str, controller=None):
     task = dict(to_container(cfg.task))
     task.pop("name", None)
     common = {"num_envs": int(cfg.env.num_envs), "device": device, "masked_reset": cfg.env.get("masked_reset", False),
+              "warp_perception": cfg.env.get("warp_perception", False),
               "robot": to_container(cfg.robot), "sim": to_container(cfg.env.sim)}
     lcfg = from_dict(LocoManipConfig, {**task, **common}, "task")
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
     ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device,
-                               masked_reset=lcfg.masked_reset)
+                               masked_reset=lcfg.masked_reset, warp_step=lcfg.warp_perception)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
     env.sync_free_reset = sync_free_reset(cfg)
     env.compile_reset_merge = lcfg.compile_reset  # the merge of a partial reset, compiled with the rest of it

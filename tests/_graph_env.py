@@ -11,10 +11,11 @@ from hydra import compose, initialize_config_dir
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
-def graph_test_env(device: str = "cuda", num_envs: int = 64, masked_reset: bool = False):
+def graph_test_env(device: str = "cuda", num_envs: int = 64, masked_reset: bool = False,
+                   warp_perception: bool = False):
     """``(env, actor)``: the transformed SigLoMa env with the policy's primers appended, and the
     actor on ``device``; the same seeds give the same rollouts. ``masked_reset``:
-    ``env.masked_reset``."""
+    ``env.masked_reset``; ``warp_perception``: ``env.warp_perception``."""
     from siglona.config import to_container
     from siglona.modules import build_policy
     from siglona.pipeline import make_siglona_env
@@ -23,7 +24,8 @@ def graph_test_env(device: str = "cuda", num_envs: int = 64, masked_reset: bool 
         cfg = compose("config", overrides=[
             f"device={device}", f"env.num_envs={num_envs}", "logger.backends=[csv]", "+experiment=siglona",
             "task.episode_s=0.3", "task.stagger_start=true", "env.sync_free_reset=true",
-            "task.compile=false", "perception.sigma.compile=false", f"env.masked_reset={str(masked_reset).lower()}"])
+            "task.compile=false", "perception.sigma.compile=false", f"env.masked_reset={str(masked_reset).lower()}",
+            f"env.warp_perception={str(warp_perception).lower()}"])
     env = make_siglona_env(cfg, device)
     torch.manual_seed(0)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)

@@ -362,15 +362,16 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
 
 
 @requires_cuda
-@pytest.mark.parametrize("masked_reset", [False, True])
-def test_graph_replays_equal_the_eager_rollouts(masked_reset):  # pragma: no cover - CUDA only
+@pytest.mark.parametrize("masked_reset,warp_perception", [(False, False), (True, False), (True, True)],
+                         ids=["torch", "masked-reset", "warp-perception"])
+def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception):  # pragma: no cover - CUDA only
     """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
     1-2 are the warm-up), every key within the GPU's own run-to-run spread, with resets at every
     step; with ``env.masked_reset=true`` too (the reset's view and Sigma Points in Warp kernels
-    that skip the worlds not reset)."""
+    that skip the worlds not reset), and with ``env.warp_perception=true`` (the step's as well)."""
     batches = {}
     for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
-        env, actor = graph_test_env("cuda", masked_reset=masked_reset)
+        env, actor = graph_test_env("cuda", masked_reset=masked_reset, warp_perception=warp_perception)
         torch.manual_seed(1)
         # 4 steps a batch: on an H200 two eager runs stayed within 2.1e-4 for 24 steps, then a few
         # worlds parted by up to 0.78 (contacts amplify the GPU's nondeterminism); 20 steps stay short of that

@@ -153,3 +153,83 @@ def test_masked_kernels_on_cuda_match_the_cpu_and_read_nothing_on_the_host():
         torch.testing.assert_close(b.cpu()[m], a[m], rtol=1e-4, atol=1e-6)
     for a, b in zip(cpu[1], gpu[1]):
         torch.testing.assert_close(b.cpu()[m], a[m], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("uint8", [False, True])
+def test_reset_view_kernel_of_every_world_is_the_torch_view(uint8):
+    # env.warp_perception: the step's view, every world in the mask (the env's uint8 mask of ones)
+    from siglona.envs.rotations import quat_to_mat
+    from siglona.envs.view import reset_view
+
+    rng = np.random.default_rng(6)
+    n, P, B = 5, 1000, 3
+    bank_p = torch.from_numpy(rng.normal(size=(B, P, 3)).astype(np.float32)) * 0.1
+    bank_n = torch.nn.functional.normalize(bank_p + 0.01, dim=-1)
+    M = quat_to_mat(torch.nn.functional.normalize(torch.randn(n, 4, generator=torch.Generator().manual_seed(1)), dim=-1))
+    t = torch.tensor([[0.1 * i - 0.2, -0.05, 0.8 + 0.3 * i] for i in range(n)])
+    obj = torch.tensor([2, 0, 1, 2, 0])
+    mask = torch.ones(n, dtype=torch.uint8) if uint8 else torch.ones(n, dtype=torch.bool)
+    pts, nrm, count = reset_view(mask, M, t, obj, bank_p, bank_n, K)
+    ref_p = torch.einsum("nij,npj->npi", M.double(), bank_p[obj].double()) + t[:, None].double()
+    ref_n = torch.einsum("nij,npj->npi", M.double(), bank_n[obj].double())
+    torch.testing.assert_close(pts.double(), ref_p, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(nrm.double(), ref_n, rtol=1e-6, atol=1e-6)
+    vis, _ = visibility_weights(pts, nrm, K)
+    assert torch.equal(count.long(), vis.sum(-1)) and (count > 0).all() and (count < P).all()
+
+
+def test_sigma_points_warp_step_equals_the_torch_step_and_the_float64_reference():
+    # SigmaPointTransform(warp_step=True): a step's moments of every row in one Warp kernel,
+    # against the torch step of the same transform and the float64 NumPy Sigma Points
+    rng = np.random.default_rng(12)
+    p, n = ellipsoid_clouds(rng, 6)
+    p[4, :] += np.array([5.0, 0.0, 0.0], np.float32)  # out of the image: invalid
+    td = TensorDict({"points_c": torch.from_numpy(p), "normals_c": torch.from_numpy(n)}, [6])
+    outs = [SigmaPointTransform(alpha_key="alpha", uvd_key="uvd", seed=4, warp_step=w)(td.clone()) for w in (False, True)]
+    a, b = outs
+    assert torch.equal(a["alpha"], b["alpha"]) and torch.equal(a["sigma_valid"], b["sigma_valid"])
+    assert a["sigma_valid"].sum() == 5 and not b["sigma_valid"][4] and (b["sigma_points"][4] == 0).all()
+    for key in ("sigma_points", "uvd"):
+        torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-5)
+    for i in range(6):
+        ref, ok, _, _ = np_sigma(p[i], n[i], float(a["alpha"][i]))
+        assert bool(b["sigma_valid"][i]) == ok
+        if ok:  # pairs (mu + a_k, mu - a_k) in either order
+            got = b["sigma_points"][i].double().numpy()
+            assert np.allclose(got[0], ref[0], atol=1e-5)
+            for k in range(3):
+                x, y, rx, ry = got[1 + 2 * k], got[2 + 2 * k], ref[1 + 2 * k], ref[2 + 2 * k]
+                assert (np.allclose(x, rx, atol=1e-4) and np.allclose(y, ry, atol=1e-4)) or \
+                       (np.allclose(x, ry, atol=1e-4) and np.allclose(y, rx, atol=1e-4)), (i, k)
+
+
+def test_sigma_points_warp_step_bad_value():
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match="warp_step"):
+            SigmaPointTransform(warp_step=bad)
+
+
+def test_siglona_pipeline_with_warp_perception_gives_the_same_rollout():
+    # env.warp_perception=true (with env.masked_reset): every key of every step equals that of the
+    # same run in torch (up to the kernels' rounding), through steps and partial resets
+    from _pipeline_runs import assert_same_steps, roll, siglona_envs
+
+    envs = siglona_envs([["env.masked_reset=true", f"env.warp_perception={m}"] for m in ("false", "true")], 8, 0.12)
+    assert envs[1].base_env.cfg.warp_perception
+    assert [t.warp_step for t in envs[1].transform if type(t).__name__ == "SigmaPointTransform"] == [True]
+    runs = [roll(env, 14, seed=3) for env in envs]
+    assert any(int(s["next", "done"].sum()) > 0 for s in runs[0])
+    assert any(bool(s["next", "sigma_valid"].any()) for s in runs[0])  # the object is seen
+
+    def close(x, y, msg):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5, msg=lambda m: f"{msg}: {m}")
+
+    assert_same_steps(runs[0], runs[1], close)
+
+
+def test_env_warp_perception_bad_value():
+    from siglona.envs.loco_manip import LocoManipConfig
+
+    for bad in (1, "yes"):
+        with pytest.raises(ValueError, match="env.warp_perception"):
+            LocoManipConfig(warp_perception=bad)

@@ -131,6 +131,12 @@ class LocoManipConfig:
     # rounding of another kernel); the rows of the worlds not reset are left unwritten, as a
     # partial reset does not keep them. From env.masked_reset.
     masked_reset: bool = False
+    # The step's view of the object (its cloud in the camera frame and the count of its visible
+    # points) through the same Warp kernel over every world, one pass that writes the cloud and
+    # counts, where the compiled torch step writes the cloud and reads it back; the SigmaPoint
+    # transform's step moments likewise (SigmaPointTransform(warp_step=True)). The same values up
+    # to the rounding of another kernel. From env.warp_perception.
+    warp_perception: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
     geometry: TaskGeometryConfig = field(default_factory=TaskGeometryConfig)
@@ -160,6 +166,8 @@ class LocoManipConfig:
             raise ValueError(f"task.reset_forward must be true or false, got {self.reset_forward!r}")
         if not isinstance(self.masked_reset, bool):
             raise ValueError(f"env.masked_reset must be true or false, got {self.masked_reset!r}")
+        if not isinstance(self.warp_perception, bool):
+            raise ValueError(f"env.warp_perception must be true or false, got {self.warp_perception!r}")
         if self.compile_controller not in (True, False):
             raise ValueError(f"task.compile_controller must be true or false, got {self.compile_controller!r}")
         if self.compile_mode not in TORCH_COMPILE_MODES:
@@ -248,6 +256,7 @@ class LocoManipEnv(BatchedEnv):
 
         z = lambda *s, **k: torch.zeros(*s, device=dev, **k)  # noqa: E731
         self.obj_idx = z(n, dtype=torch.long)
+        self._all_worlds = torch.ones(n, dtype=torch.uint8, device=dev)  # the step's mask of env.warp_perception
         self.obj_pos = z(n, 3)
         self.obj_rot = torch.eye(3, device=dev).expand(n, 3, 3).clone()
         self.obj_extents = z(n, 3)
@@ -429,20 +438,20 @@ class LocoManipEnv(BatchedEnv):
         return _finite(points_c), _finite(normals_c)
 
     def _view_eager(self):
-        """``(points_c, normals_c, visible)`` of the reset's observation: the object's cloud in the
-        camera frame and whether it is in view (``self._reset_view``, compiled with
-        ``task.compile_reset``)."""
+        """``(points_c, normals_c, visible count)`` of the reset's observation: the object's cloud
+        in the camera frame and the count of its visible points (``self._reset_view``, compiled
+        with ``task.compile_reset``)."""
         points_c, normals_c = self._clouds(self.camera_pose())
-        return points_c, normals_c, self._visible_count(points_c, normals_c) >= MIN_VISIBLE
+        return points_c, normals_c, self._visible_count(points_c, normals_c)
 
     _reset_view = _view_eager
 
     def _masked_view(self, mask: torch.Tensor):
-        """The reset's view of the worlds of ``mask`` only (``env.masked_reset``; Warp kernel)."""
+        """The view of the worlds of ``mask`` only (Warp kernel): the reset's under
+        ``env.masked_reset``, the step's (every world, a uint8 mask) under ``env.warp_perception``."""
         M, t = self._reset_pose()
-        points_c, normals_c, count = reset_view(mask, M, t, self.obj_idx, self.bank.points, self.bank.normals,
-                                                PinholeIntrinsics(*self.intrinsics))
-        return points_c, normals_c, count >= MIN_VISIBLE
+        return reset_view(mask, M, t, self.obj_idx, self.bank.points, self.bank.normals,
+                          PinholeIntrinsics(*self.intrinsics))
 
     def _visible_count(self, points_c, normals_c) -> torch.Tensor:
         """Points the camera sees (back-face test and image bounds, as SigmaPointTransform)."""
@@ -451,8 +460,8 @@ class LocoManipEnv(BatchedEnv):
         return visibility_weights(points_c, normals_c, self.intrinsics)[0].sum(-1)
 
     def _state(self, view: tuple | None = None):
-        """The task's state after the physics; ``view``: the reset's ``(points_c, normals_c,
-        visible)``, computed on its own (``_view_eager``), in place of the step's."""
+        """The task's state after the physics; ``view``: ``(points_c, normals_c, visible count)``
+        computed on its own (``_view_eager``, ``_masked_view``), in place of the step's."""
         b = self.base
         quat = b.base_quat
         yaw, pitch, roll = euler_zyx(quat)
@@ -465,7 +474,8 @@ class LocoManipEnv(BatchedEnv):
             points_c, normals_c = self._clouds(T_wc)
             visible = self._visible_count(points_c, normals_c) >= MIN_VISIBLE
         else:
-            points_c, normals_c, visible = view
+            points_c, normals_c, count = view
+            visible = count >= MIN_VISIBLE
         return {
             "ee": ee, "err": err, "e_pos": e_pos, "e_rot": e_rot, "T_wc": T_wc,
             "points_c": points_c, "normals_c": normals_c,
@@ -531,13 +541,16 @@ class LocoManipEnv(BatchedEnv):
         self.base.apply_commands(clipped)
         # drawn here, in the order of the eager code: a compiled function cannot take a Generator
         noise = self._randn(self.cfg.num_envs, PROPRIO_SIZE) if self.cfg.obs_noise.enabled else None
-        out = self._after_physics(action, clipped, noise)
+        view = self._masked_view(self._all_worlds) if self.cfg.warp_perception else None
+        out = self._after_physics(action, clipped, noise, view)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
-    def _after_physics_eager(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None) -> dict:
-        """Everything of a step after the physics, on tensors only (``task.compile`` compiles it)."""
+    def _after_physics_eager(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None,
+                             view: tuple | None = None) -> dict:
+        """Everything of a step after the physics, on tensors only (``task.compile`` compiles it);
+        ``view``: the step's view from the Warp kernel (``env.warp_perception``)."""
         self.step_count += 1
-        s = self._state()
+        s = self._state(view)
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
         succeeded = self.hold >= self.hold_steps
         fell = self.base.fell()

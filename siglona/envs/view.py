@@ -1,12 +1,15 @@
-"""The camera's view of the object for the worlds of a reset mask only, as one Warp kernel.
+"""The camera's view of the object for the worlds of a mask, as one Warp kernel.
 
 A sync-free partial reset (``siglona.envs.batched.SyncFreeReset``) runs every step over every
 world and keeps the result of the worlds that ended only. Its observation's costly part is the
 object's cloud in the camera frame ([N, P, 3] points and normals, P = 1000) and the count of its
 visible points: computed in torch, that is the work of the step's own view a second time, every
-step. :func:`reset_view` launches one thread per world and 32 points; the threads of worlds
-outside the mask return at once, so a step with a few resets costs a few worlds' work, with no
-host read and no data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``.
+step. :func:`reset_view` launches one thread per world and slice of 32 points (32 apart, so that
+a warp's threads write neighbouring points); the threads of worlds outside the mask return at
+once, so a step with a few resets costs a few worlds' work, with no host read and no
+data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``. With every world
+in the mask it is the step's view in one pass (``env.warp_perception``), where the compiled torch
+step writes the cloud and reads it back for the count.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import torch
 import warp as wp
 
 from ..transforms._geometry import PinholeIntrinsics
-from ..transforms._masked import CHUNK, visible_weight
+from ..transforms._masked import CHUNK, slices, visible_weight
 from ..warp_launch import launch
 
 __all__ = ["reset_view"]
@@ -42,9 +45,10 @@ def _view_kernel(mask: wp.array(dtype=wp.uint8), rot: wp.array(dtype=wp.mat33), 
     M = rot[w]
     t = shift[w]
     npts = points.shape[1]
+    stride = (npts + CHUNK - 1) // CHUNK
     seen = int(0)
     for j in range(CHUNK):
-        i = c * CHUNK + j
+        i = j * stride + c
         if i < npts:
             p = _finite(M * bank_points[o, i] + t)
             n = _finite(M * bank_normals[o, i])
@@ -59,7 +63,7 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
                bank_points: torch.Tensor, bank_normals: torch.Tensor, intrinsics: PinholeIntrinsics,
                near: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(points_c [N, P, 3], normals_c [N, P, 3], visible count [N] int32)`` of the worlds of
-    ``mask`` ([N] bool): ``rot`` [N, 3, 3] and ``shift`` [N, 3] map object-frame points into the
+    ``mask`` ([N] bool or uint8): ``rot`` [N, 3, 3] and ``shift`` [N, 3] map object-frame points into the
     camera frame (``p_c = rot p + shift``), ``obj`` [N] indexes the bank's clouds ``[B, P, 3]``.
     Non-finite coordinates become 0; a point counts as visible under the test of
     :func:`siglona.transforms.visibility_weights` (back face, depth above ``near``, inside the
@@ -72,8 +76,10 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
     count = torch.zeros(n, device=dev, dtype=torch.int32)
     K = intrinsics
     wp.init()
-    launch(_view_kernel, (n, (p + CHUNK - 1) // CHUNK), [
-        wp.from_torch(mask.reshape(n).to(torch.uint8)), wp.from_torch(rot.contiguous(), dtype=wp.mat33),
+    m = mask.reshape(n)
+    m = m if m.dtype == torch.uint8 else m.to(torch.uint8)
+    launch(_view_kernel, (n, slices(p)), [
+        wp.from_torch(m), wp.from_torch(rot.contiguous(), dtype=wp.mat33),
         wp.from_torch(shift.contiguous(), dtype=wp.vec3), wp.from_torch(obj.to(torch.int32)),
         wp.from_torch(bank_points.contiguous(), dtype=wp.vec3), wp.from_torch(bank_normals.contiguous(), dtype=wp.vec3),
         float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near),

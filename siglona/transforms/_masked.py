@@ -1,8 +1,14 @@
-"""The weighted moments of the Sigma Points for the rows of a reset mask only, as two Warp kernels
-(``SigmaPointTransform(masked_reset=True)``): one thread per row and 32 points, which adds their
-share into its row's sums (atomic adds); the threads of rows outside the mask return at once, so
-a partial reset that runs every step over every row (a sync-free reset) costs the reset rows'
-work only, with no host read and no data-dependent shape. The order of the adds varies, so the
+"""The visible-weighted moments of a cloud in one Warp kernel, for the rows of a mask: the Sigma
+Points' partial reset of the reset rows only (``SigmaPointTransform(masked_reset=True)``), and
+their step over every row (``warp_step=True``).
+
+One thread per row and per slice of 32 points (the slice's points are 32 apart, so that the
+threads of a warp read neighbouring points) adds its points' shares into its row's sums (atomic
+adds); the threads of rows outside the mask return at once, so a partial reset that runs every
+step over every row (a sync-free reset) costs the reset rows' work only, with no host read and no
+data-dependent shape. One pass over the cloud: the second moments are summed about the row's
+first point (the shifted form of the covariance, which keeps float32's rounding relative to the
+object's size, not to its distance) and centred afterwards. The order of the adds varies, so the
 sums vary in their last bits from run to run."""
 from __future__ import annotations
 
@@ -12,7 +18,7 @@ import warp as wp
 from siglona.transforms._geometry import PinholeIntrinsics
 from siglona.warp_launch import launch
 
-__all__ = ["masked_moments", "visible_weight"]
+__all__ = ["masked_moments", "moment_sums", "moments_from_sums", "visible_weight"]
 
 
 @wp.func
@@ -30,54 +36,85 @@ def visible_weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: 
     return -1.0
 
 
-CHUNK = 32  # points a thread adds up: a launch of rows x P / 32 threads, most of which exit at once
+CHUNK = 32  # points a thread adds up: a launch of rows x ceil(P / 32) threads
+
+
+def slices(npts: int) -> int:
+    """Threads per row of a cloud of ``npts`` points (each takes every ``slices``-th point)."""
+    return (npts + CHUNK - 1) // CHUNK
 
 
 @wp.kernel
-def _sums_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3),
-                 fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float,
-                 count: wp.array(dtype=wp.int32), total: wp.array(dtype=float), first: wp.array(dtype=wp.vec3)):
+def _moments_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3),
+                    normals: wp.array2d(dtype=wp.vec3), fx: float, fy: float, cx: float, cy: float, width: float,
+                    height: float, near: float, count: wp.array(dtype=wp.int32), total: wp.array(dtype=float),
+                    origin: wp.array(dtype=wp.vec3), first: wp.array(dtype=wp.vec3),
+                    second: wp.array(dtype=wp.mat33)):
     w, c = wp.tid()
     if mask[w] == wp.uint8(0):
         return
     npts = points.shape[1]
+    stride = (npts + CHUNK - 1) // CHUNK
+    o = points[w, 0]
+    if c == 0:
+        origin[w] = o
     seen = int(0)
     tot = float(0.0)
     s = wp.vec3(0.0)
+    ss = wp.mat33(0.0)
     for j in range(CHUNK):
-        i = c * CHUNK + j
+        i = j * stride + c
         if i < npts:
             p = points[w, i]
             wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
             if wt >= 0.0:
                 seen += 1
+                d = p - o
                 tot += wt
-                s += wt * p
+                s += wt * d
+                ss += wp.outer(wt * d, d)
     wp.atomic_add(count, w, seen)
     wp.atomic_add(total, w, tot)
     wp.atomic_add(first, w, s)
+    wp.atomic_add(second, w, ss)
 
 
-@wp.kernel
-def _cov_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3),
-                fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float, tiny: float,
-                total: wp.array(dtype=float), first: wp.array(dtype=wp.vec3), cov: wp.array(dtype=wp.mat33)):
-    w, c = wp.tid()
-    if mask[w] == wp.uint8(0):
-        return
-    npts = points.shape[1]
-    inv = 1.0 / wp.max(total[w], tiny)
-    m = first[w] * inv
-    acc = wp.mat33(0.0)
-    for j in range(CHUNK):
-        i = c * CHUNK + j
-        if i < npts:
-            p = points[w, i]
-            wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
-            if wt > 0.0:
-                d = p - m
-                acc += wp.outer((wt * inv) * d, d)
-    wp.atomic_add(cov, w, acc)
+def moment_sums(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, intrinsics: PinholeIntrinsics,
+                near: float = 1e-3) -> tuple[torch.Tensor, ...]:
+    """The sums of the rows of ``mask`` ([B] bool or uint8) of the clouds ``points`` / ``normals``
+    ``[B, N, 3]`` (float32), each point with the weight of
+    :func:`siglona.transforms.visibility_weights`, in one kernel: ``(count [B] int32, total [B],
+    origin [B, 3], first [B, 3], second [B, 3, 3])``: the visible points, their weights' sum, the
+    row's first point ``o`` and the weighted sums of ``p - o`` and of ``(p - o)(p - o)^T``. Rows
+    outside the mask are zeros. :func:`moments_from_sums` makes the moments of them."""
+    b, n = points.shape[0], points.shape[1]
+    dev = points.device
+    z = lambda *s: torch.zeros(b, *s, device=dev, dtype=torch.float32)  # noqa: E731
+    count = torch.zeros(b, device=dev, dtype=torch.int32)
+    total, origin, first, second = z(), z(3), z(3), z(3, 3)
+    K = intrinsics
+    wp.init()
+    m = mask.reshape(b)
+    m = wp.from_torch(m if m.dtype == torch.uint8 else m.to(torch.uint8))
+    pts, nrm = wp.from_torch(points.contiguous(), dtype=wp.vec3), wp.from_torch(normals.contiguous(), dtype=wp.vec3)
+    cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
+    launch(_moments_kernel, (b, slices(n)), [
+        m, pts, nrm, *cam, wp.from_torch(count), wp.from_torch(total), wp.from_torch(origin, dtype=wp.vec3),
+        wp.from_torch(first, dtype=wp.vec3), wp.from_torch(second, dtype=wp.mat33)], dev)
+    return count, total, origin, first, second
+
+
+def moments_from_sums(count, total, origin, first, second):
+    """``(count [B] long, mu [B, 3], cov [B, 3, 3])`` of :func:`moment_sums`: the weighted
+    centroid and the centred covariance of the normalised weights (zeros for a row without a
+    visible point)."""
+    tiny = torch.finfo(total.dtype).tiny
+    inv = 1.0 / total.clamp_min(tiny)
+    m = first * inv.unsqueeze(-1)  # the centroid about the origin
+    seen = (total > 0).unsqueeze(-1)
+    mu = torch.where(seen, origin + m, torch.zeros_like(m))
+    cov = second * inv[..., None, None] - m.unsqueeze(-1) * m.unsqueeze(-2)
+    return count.long(), mu, cov
 
 
 def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, intrinsics: PinholeIntrinsics,
@@ -87,21 +124,4 @@ def masked_moments(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tens
     :func:`siglona.transforms.weighted_sigma_points` computes them from
     :func:`siglona.transforms.visibility_weights`: the visible count, the weighted centroid and
     the centred covariance of the normalised weights. Rows outside the mask are zeros."""
-    b, n = points.shape[0], points.shape[1]
-    dev = points.device
-    count = torch.zeros(b, device=dev, dtype=torch.int32)
-    total = torch.zeros(b, device=dev, dtype=torch.float32)
-    first = torch.zeros(b, 3, device=dev, dtype=torch.float32)
-    cov = torch.zeros(b, 3, 3, device=dev, dtype=torch.float32)
-    K = intrinsics
-    wp.init()
-    m = wp.from_torch(mask.reshape(b).to(torch.uint8))
-    pts, nrm = wp.from_torch(points.contiguous(), dtype=wp.vec3), wp.from_torch(normals.contiguous(), dtype=wp.vec3)
-    cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
-    tiny = float(torch.finfo(torch.float32).tiny)
-    t_wp, f_wp = wp.from_torch(total), wp.from_torch(first, dtype=wp.vec3)
-    chunks = (n + CHUNK - 1) // CHUNK
-    launch(_sums_kernel, (b, chunks), [m, pts, nrm, *cam, wp.from_torch(count), t_wp, f_wp], dev)
-    launch(_cov_kernel, (b, chunks), [m, pts, nrm, *cam, tiny, t_wp, f_wp, wp.from_torch(cov, dtype=wp.mat33)], dev)
-    mu = first / total.clamp_min(tiny).unsqueeze(-1)
-    return count.long(), mu, cov
+    return moments_from_sums(*moment_sums(mask, points, normals, intrinsics, near))

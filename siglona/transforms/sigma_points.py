@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 
 from siglona.transforms._geometry import as_intrinsics, PinholeIntrinsics, project_points, symmetric_eig3
-from siglona.transforms._masked import masked_moments
+from siglona.transforms._masked import moment_sums, moments_from_sums
 from siglona.transforms._stateful import PerceptionTransform
 
 __all__ = ["SigmaPointTransform", "compute_sigma_points", "sigma_points_from_moments", "sigma_points_uvd",
@@ -119,6 +119,14 @@ def sigma_points_from_moments(mu: torch.Tensor, cov: torch.Tensor, count: torch.
     return sigma, valid
 
 
+def sigma_points_from_sums(count, total, origin, first, second, alpha, min_visible: int = 10,
+                           min_spread: float = 1e-9):
+    """:func:`sigma_points_from_moments` of the sums of
+    :func:`siglona.transforms._masked.moment_sums`."""
+    count, mu, cov = moments_from_sums(count, total, origin, first, second)
+    return sigma_points_from_moments(mu, cov, count, alpha, min_visible, min_spread)
+
+
 def sigma_points_uvd(sigma: torch.Tensor, intrinsics: PinholeIntrinsics | None = None, near: float = 1e-3):
     """``(u, v, depth)`` of points ``[..., 3]`` (pixels, pixels, metres); depth clamped for the division."""
     u, v, z = project_points(sigma, as_intrinsics(intrinsics), near)
@@ -156,11 +164,15 @@ class SigmaPointTransform(PerceptionTransform):
             default inductor mode): its ~250 small ops become a few fused kernels. The first
             call compiles (seconds); a new batch or cloud size compiles again.
         masked_reset: a partial reset computes the visible-weighted moments of the reset rows
-            only, in two Warp kernels whose threads of the other rows return at once
-            (``siglona.transforms._masked.masked_moments``; one flat batch dimension, float32), for
+            only, in one Warp kernel whose threads of the other rows return at once
+            (``siglona.transforms._masked.moment_sums``; one flat batch dimension, float32), for
             resets that run every step over every row (a sync-free reset). The same Sigma Points
             up to the rounding of another summation; rows outside the mask, which a partial
             reset does not keep, get those of an empty cloud. Default off.
+        warp_step: a step computes the moments of every row in the same Warp kernel, in one pass
+            over the cloud, where the compiled torch step reads it three times (one flat batch
+            dimension, float32; other inputs take the torch step). The same Sigma Points up to
+            the rounding of another summation. Default off.
 
     Examples:
         >>> import torch
@@ -194,14 +206,19 @@ class SigmaPointTransform(PerceptionTransform):
         reset_key: NestedKey | None = None,
         compile: bool = False,
         masked_reset: bool = False,
+        warp_step: bool = False,
     ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(in_keys) != 2 or len(out_keys) != 2:
             raise ValueError("SigmaPointTransform takes in_keys=(points, normals) and out_keys=(sigma, valid)")
         if not isinstance(masked_reset, bool):
             raise ValueError(f"SigmaPointTransform: masked_reset must be True or False, got {masked_reset!r}")
+        if not isinstance(warp_step, bool):
+            raise ValueError(f"SigmaPointTransform: warp_step must be True or False, got {warp_step!r}")
         super().__init__(in_keys, out_keys, seed=seed, reset_key=reset_key)
         self.masked_reset = bool(masked_reset)
+        self.warp_step = bool(warp_step)
+        self._all_rows: torch.Tensor | None = None  # the mask of warp_step: every row (uint8)
         self._moments_compiled = None
         self.compiled = compile
         self.uvd_key = uvd_key
@@ -229,9 +246,15 @@ class SigmaPointTransform(PerceptionTransform):
         points = self._get_input(td, self.in_keys[0])
         normals = self._get_input(td, self.in_keys[1])
         self._ensure_state(points)
-        if mask is not None and self.masked_reset and points.ndim == 3 and points.dtype == torch.float32:
-            count, mu, cov = masked_moments(mask, points, normals, self.intrinsics, self.near)
-            sigma, valid = self._moments_fn(mu, cov, count, self.alpha, self.min_visible)
+        flat = points.ndim == 3 and points.dtype == torch.float32
+        if mask is None and self.warp_step and flat:
+            if self._all_rows is None or self._all_rows.shape[0] != points.shape[0] or \
+                    self._all_rows.device != points.device:
+                self._all_rows = torch.ones(points.shape[0], dtype=torch.uint8, device=points.device)
+            mask = self._all_rows
+        if mask is not None and (self.masked_reset or mask is self._all_rows) and flat:
+            sums = moment_sums(mask, points, normals, self.intrinsics, self.near)
+            sigma, valid = self._moments_fn(*sums, self.alpha, self.min_visible)
         else:
             sigma, valid, _, _ = self._step_fn(points, normals, self.alpha, self.intrinsics, self.min_visible,
                                                self.near)
@@ -246,14 +269,15 @@ class SigmaPointTransform(PerceptionTransform):
 
     @property
     def _moments_fn(self):
-        """:func:`sigma_points_from_moments` of ``masked_reset``, compiled on its own with ``compile``."""
+        """:func:`sigma_points_from_sums` of ``masked_reset`` and ``warp_step``, compiled on its own
+        with ``compile``."""
         if not self.compiled:
-            return sigma_points_from_moments
+            return sigma_points_from_sums
         if self._moments_compiled is None:
             from siglona.config import CompiledOrEager
 
-            self._moments_compiled = CompiledOrEager(sigma_points_from_moments, "SigmaPointTransform(compile=True)",
-                                                     "masked reset")
+            self._moments_compiled = CompiledOrEager(sigma_points_from_sums, "SigmaPointTransform(compile=True)",
+                                                     "Warp moments")
         return self._moments_compiled
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:

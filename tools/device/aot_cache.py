@@ -38,9 +38,9 @@ def _envs(controller: str):
     common = ["device=cpu", "env.num_envs=4"]
     with initialize_config_dir(str(ROOT / "conf"), version_base=None):
         yield make_env(compose("config", ["task=locomotion", *common]), "cpu")
-        # env.masked_reset: its reset-view and Sigma Point kernels are Warp modules of their own
+        # env.masked_reset / env.warp_perception: their view and Sigma Point kernels are Warp modules of their own
         yield make_env(compose("config", ["+experiment=siglona", f"task.controller={controller}",
-                                          "env.masked_reset=true", *common]), "cpu")
+                                          "env.masked_reset=true", "env.warp_perception=true", *common]), "cpu")
 
 
 def staged_versions(p4: Path) -> dict[str, str]:
