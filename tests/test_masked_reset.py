@@ -100,31 +100,43 @@ def test_reset_view_kernel_matches_the_torch_view():
     assert (count[mask] > 0).all()
 
 
-def test_siglona_pipeline_with_masked_resets_gives_the_same_rollout():
-    # env.masked_reset=true with 8 worlds and short staggered episodes: every key of every step
-    # equals that of the same run without it (up to the kernels' rounding), through sync-free
-    # partial resets of one and of several worlds at a time
+def _same_rollouts(without, with_, seed):
+    """Two SigLoMa pipelines of 8 worlds with short staggered episodes (overrides ``without`` and
+    ``with_``), 14 steps each from the same seeds: every key of every step equal up to the
+    kernels' rounding. Returns the envs and the first run."""
     from _pipeline_runs import assert_same_steps, roll, siglona_envs
 
-    envs = siglona_envs([[f"env.masked_reset={m}"] for m in ("false", "true")], 8, 0.12)
-    assert envs[1].base_env.cfg.masked_reset
-    assert [t.masked_reset for t in envs[1].transform if type(t).__name__ == "SigmaPointTransform"] == [True]
-    runs = [roll(env, 14, seed=2) for env in envs]
-    ends = [int(s["next", "done"].sum()) for s in runs[0]]
-    assert any(e == 1 for e in ends) and any(e > 1 for e in ends), ends
+    envs = siglona_envs([without, with_], 8, 0.12)
+    runs = [roll(env, 14, seed=seed) for env in envs]
 
     def close(x, y, msg):
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5, msg=lambda m: f"{msg}: {m}")
 
     assert_same_steps(runs[0], runs[1], close)
+    return envs, runs[0]
 
 
-def test_env_masked_reset_bad_value():
+def _sigma_transform(env):
+    (t,) = [t for t in env.transform if type(t).__name__ == "SigmaPointTransform"]
+    return t
+
+
+def test_siglona_pipeline_with_masked_resets_gives_the_same_rollout():
+    # env.masked_reset=true: the same rollout as without it, through sync-free partial resets of
+    # one and of several worlds at a time
+    envs, run = _same_rollouts(["env.masked_reset=false"], ["env.masked_reset=true"], seed=2)
+    assert envs[1].base_env.cfg.masked_reset and _sigma_transform(envs[1]).masked_reset
+    ends = [int(s["next", "done"].sum()) for s in run]
+    assert any(e == 1 for e in ends) and any(e > 1 for e in ends), ends
+
+
+@pytest.mark.parametrize("key", ["masked_reset", "warp_perception"])
+def test_env_perception_kernel_options_bad_value(key):
     from siglona.envs.loco_manip import LocoManipConfig
 
     for bad in (1, "yes"):
-        with pytest.raises(ValueError, match="env.masked_reset"):
-            LocoManipConfig(masked_reset=bad)
+        with pytest.raises(ValueError, match=f"env.{key}"):
+            LocoManipConfig(**{key: bad})
 
 
 @requires_cuda
@@ -210,26 +222,11 @@ def test_sigma_points_warp_step_bad_value():
 
 
 def test_siglona_pipeline_with_warp_perception_gives_the_same_rollout():
-    # env.warp_perception=true (with env.masked_reset): every key of every step equals that of the
-    # same run in torch (up to the kernels' rounding), through steps and partial resets
-    from _pipeline_runs import assert_same_steps, roll, siglona_envs
-
-    envs = siglona_envs([["env.masked_reset=true", f"env.warp_perception={m}"] for m in ("false", "true")], 8, 0.12)
-    assert envs[1].base_env.cfg.warp_perception
-    assert [t.warp_step for t in envs[1].transform if type(t).__name__ == "SigmaPointTransform"] == [True]
-    runs = [roll(env, 14, seed=3) for env in envs]
-    assert any(int(s["next", "done"].sum()) > 0 for s in runs[0])
-    assert any(bool(s["next", "sigma_valid"].any()) for s in runs[0])  # the object is seen
-
-    def close(x, y, msg):
-        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5, msg=lambda m: f"{msg}: {m}")
-
-    assert_same_steps(runs[0], runs[1], close)
-
-
-def test_env_warp_perception_bad_value():
-    from siglona.envs.loco_manip import LocoManipConfig
-
-    for bad in (1, "yes"):
-        with pytest.raises(ValueError, match="env.warp_perception"):
-            LocoManipConfig(warp_perception=bad)
+    # env.warp_perception=true (with env.masked_reset): the same rollout as the torch step's,
+    # through steps and partial resets
+    envs, run = _same_rollouts(["env.masked_reset=true", "env.warp_perception=false"],
+                               ["env.masked_reset=true", "env.warp_perception=true"], seed=3)
+    assert envs[1].base_env.cfg.warp_perception and _sigma_transform(envs[1]).warp_step
+    assert not _sigma_transform(envs[0]).warp_step
+    assert any(int(s["next", "done"].sum()) > 0 for s in run)
+    assert any(bool(s["next", "sigma_valid"].any()) for s in run)  # the object is seen
