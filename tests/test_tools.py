@@ -1,5 +1,6 @@
 """The tools: tools/device/pack.py (checkpoints into tars under the returned-file limit),
-tools/failure_modes.py (how table 1's trials end) and benchmarks/op_counts.py's counter."""
+tools/failure_modes.py (how table 1's trials end), benchmarks/op_counts.py's counter and the
+kernel variants of benchmarks/perception_kernels.py."""
 
 import importlib.util
 import tarfile
@@ -19,6 +20,27 @@ def _load(name, path):
 
 def _pack():
     return _load("pack", ROOT / "tools" / "device" / "pack.py")
+
+
+@pytest.mark.parametrize("threads", [8, 64])
+def test_perception_kernel_variants_compute_the_torch_view_and_moments(threads):
+    # the benchmark's kernels with another thread count a cloud: the env's torch view and the
+    # transform's torch moments, which the benchmark times them against
+    import torch
+
+    pk = _load("perception_kernels", ROOT / "benchmarks" / "perception_kernels.py")
+    M, t, obj, bank_p, bank_n = pk.clouds(12, 300, "cpu", seed=4)
+    ref = pk.view_torch(M, t, obj.long(), bank_p, bank_n)
+    got = pk.view_threads(threads, M, t, obj, bank_p, bank_n)
+    torch.testing.assert_close(got[0], ref[0], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(got[1], ref[1], rtol=1e-6, atol=1e-6)
+    assert torch.equal(got[2].long(), ref[2]) and (ref[2] > 0).all()
+    _, _, vis, wts = pk.moments_torch(ref[0], ref[1], torch.full((12,), 1.2))
+    count, mu, cov = pk.moments_from_sums(*pk.moments_threads(threads, ref[0], ref[1]))
+    rc, rmu, rcov = pk._torch_moments(ref[0], wts, vis)
+    assert torch.equal(count, rc)
+    torch.testing.assert_close(mu, rmu, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(cov, rcov, rtol=1e-4, atol=1e-7)
 
 
 def test_op_counter_counts_ops_and_the_bytes_they_write():
