@@ -30,6 +30,11 @@ from siglona.warp_launch import launch
 
 K = PinholeIntrinsics()
 
+# The package's two kernels (siglona/envs/view.py, siglona/transforms/_masked.py) with the thread
+# count a cloud as a launch argument instead of the constant CHUNK. They are copies on purpose: the
+# package's kernels stay the code that the GPU timed; if a thread count pays here, the package
+# takes it (a new CHUNK) and these copies go.
+
 
 @wp.kernel
 def _view_t(rot: wp.array(dtype=wp.mat33), shift: wp.array(dtype=wp.vec3), obj: wp.array(dtype=wp.int32),
