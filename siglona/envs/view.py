@@ -17,7 +17,7 @@ import torch
 import warp as wp
 
 from ..transforms._geometry import PinholeIntrinsics
-from ..transforms._masked import CHUNK, slices, visible_weight
+from ..transforms._masked import CHUNK, slices, uint8_mask, visible_weight
 from ..warp_launch import launch
 
 __all__ = ["reset_view"]
@@ -63,8 +63,9 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
                bank_points: torch.Tensor, bank_normals: torch.Tensor, intrinsics: PinholeIntrinsics,
                near: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(points_c [N, P, 3], normals_c [N, P, 3], visible count [N] int32)`` of the worlds of
-    ``mask`` ([N] bool or uint8): ``rot`` [N, 3, 3] and ``shift`` [N, 3] map object-frame points into the
-    camera frame (``p_c = rot p + shift``), ``obj`` [N] indexes the bank's clouds ``[B, P, 3]``.
+    ``mask`` ([N] bool or uint8): ``rot`` [N, 3, 3] and ``shift`` [N, 3] map object-frame points
+    into the camera frame (``p_c = rot p + shift``), ``obj`` [N] indexes the bank's clouds
+    ``[B, P, 3]``.
     Non-finite coordinates become 0; a point counts as visible under the test of
     :func:`siglona.transforms.visibility_weights` (back face, depth above ``near``, inside the
     image). Rows outside the mask are left unwritten (``torch.empty``; their count is 0): what a
@@ -76,10 +77,8 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
     count = torch.zeros(n, device=dev, dtype=torch.int32)
     K = intrinsics
     wp.init()
-    m = mask.reshape(n)
-    m = m if m.dtype == torch.uint8 else m.to(torch.uint8)
     launch(_view_kernel, (n, slices(p)), [
-        wp.from_torch(m), wp.from_torch(rot.contiguous(), dtype=wp.mat33),
+        wp.from_torch(uint8_mask(mask, n)), wp.from_torch(rot.contiguous(), dtype=wp.mat33),
         wp.from_torch(shift.contiguous(), dtype=wp.vec3), wp.from_torch(obj.to(torch.int32)),
         wp.from_torch(bank_points.contiguous(), dtype=wp.vec3), wp.from_torch(bank_normals.contiguous(), dtype=wp.vec3),
         float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near),

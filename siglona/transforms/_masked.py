@@ -44,6 +44,13 @@ def slices(npts: int) -> int:
     return (npts + CHUNK - 1) // CHUNK
 
 
+def uint8_mask(mask: torch.Tensor, rows: int) -> torch.Tensor:
+    """``mask`` ([rows] or [rows, 1], bool or uint8) as the kernels' flat uint8 mask (no copy if it
+    is one already)."""
+    m = mask.reshape(rows)
+    return m if m.dtype == torch.uint8 else m.to(torch.uint8)
+
+
 @wp.kernel
 def _moments_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3),
                     normals: wp.array2d(dtype=wp.vec3), fx: float, fy: float, cx: float, cy: float, width: float,
@@ -94,8 +101,7 @@ def moment_sums(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor,
     total, origin, first, second = z(), z(3), z(3), z(3, 3)
     K = intrinsics
     wp.init()
-    m = mask.reshape(b)
-    m = wp.from_torch(m if m.dtype == torch.uint8 else m.to(torch.uint8))
+    m = wp.from_torch(uint8_mask(mask, b))
     pts, nrm = wp.from_torch(points.contiguous(), dtype=wp.vec3), wp.from_torch(normals.contiguous(), dtype=wp.vec3)
     cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
     launch(_moments_kernel, (b, slices(n)), [

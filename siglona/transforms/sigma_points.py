@@ -246,14 +246,12 @@ class SigmaPointTransform(PerceptionTransform):
         points = self._get_input(td, self.in_keys[0])
         normals = self._get_input(td, self.in_keys[1])
         self._ensure_state(points)
-        flat = points.ndim == 3 and points.dtype == torch.float32
-        if mask is None and self.warp_step and flat:
-            if self._all_rows is None or self._all_rows.shape[0] != points.shape[0] or \
-                    self._all_rows.device != points.device:
-                self._all_rows = torch.ones(points.shape[0], dtype=torch.uint8, device=points.device)
-            mask = self._all_rows
-        if mask is not None and (self.masked_reset or mask is self._all_rows) and flat:
-            sums = moment_sums(mask, points, normals, self.intrinsics, self.near)
+        # the Warp kernel: a step under warp_step (every row), a partial reset under masked_reset
+        warp = points.ndim == 3 and points.dtype == torch.float32 and (
+            self.warp_step if mask is None else self.masked_reset)
+        if warp:
+            sums = moment_sums(self._every_row(points) if mask is None else mask, points, normals,
+                               self.intrinsics, self.near)
             sigma, valid = self._moments_fn(*sums, self.alpha, self.min_visible)
         else:
             sigma, valid, _, _ = self._step_fn(points, normals, self.alpha, self.intrinsics, self.min_visible,
@@ -266,6 +264,14 @@ class SigmaPointTransform(PerceptionTransform):
         if self.alpha_key is not None:
             td.set(self.alpha_key, self.alpha.clone())
         return td
+
+    def _every_row(self, points: torch.Tensor) -> torch.Tensor:
+        """The mask of ``warp_step``: every row (uint8), kept for the batch and device of
+        ``points``."""
+        rows = self._all_rows
+        if rows is None or rows.shape[0] != points.shape[0] or rows.device != points.device:
+            rows = self._all_rows = torch.ones(points.shape[0], dtype=torch.uint8, device=points.device)
+        return rows
 
     @property
     def _moments_fn(self):
