@@ -4,8 +4,8 @@ moments, at ``--nworld`` clouds of ``--points`` points.
 
 Rows: the compiled torch step (what ``env.warp_perception=false`` runs; eager on the CPU unless
 ``--compile``), the package's Warp kernels (``siglona.envs.view.reset_view``,
-``siglona.transforms._masked.moment_sums``: 32 threads a cloud, what ``env.warp_perception=true``
-runs), and the same arithmetic with ``--threads`` threads a cloud (kernels of this script, the
+``siglona.transforms._masked.moment_sums``: ``slices(points)`` threads a cloud, 16 for 1000 points,
+what ``env.warp_perception=true`` runs), and the same arithmetic with ``--threads`` threads a cloud (kernels of this script, the
 thread count a launch argument), to see whether fewer atomic adds into a cloud's sums pay. Each row
 gives ms a call (median of ``--iters``), its ratio to the torch row, the cloud's bytes read or
 written per second, and its largest difference to the torch row's result.
@@ -25,15 +25,15 @@ import warp as wp
 from siglona.envs.view import _finite, reset_view
 from siglona.transforms import PinholeIntrinsics, compute_sigma_points, visibility_weights
 from siglona.transforms._geometry import rotate_vectors
-from siglona.transforms._masked import moment_sums, moments_from_sums, visible_weight
+from siglona.transforms._masked import moment_sums, moments_from_sums, slices, visible_weight
 from siglona.warp_launch import launch
 
 K = PinholeIntrinsics()
 
 # The package's two kernels (siglona/envs/view.py, siglona/transforms/_masked.py) with the thread
 # count a cloud as a launch argument instead of the constant CHUNK. They are copies on purpose: the
-# package's kernels stay the code that the GPU timed; if a thread count pays here, the package
-# takes it (a new CHUNK) and these copies go.
+# package's kernels stay the code that the GPU timed, and these let another GPU or cloud size
+# choose its CHUNK (the forty-fourth session's H100 chose 16 threads a cloud, CHUNK = 64).
 
 
 @wp.kernel
@@ -184,7 +184,7 @@ def main(argv=None):
     ms, ref_view = timed(lambda: vt(M, t, obj_long, bank_p, bank_n), args.iters, dev)
     rows.append(("view, torch" + (" (compiled)" if compiled else ""), ms, 0.0))
     ms, out = timed(lambda: reset_view(ones, M, t, obj, bank_p, bank_n, K), args.iters, dev)
-    rows.append(("view, reset_view (32 threads a cloud)", ms, _view_diff(out, ref_view)))
+    rows.append((f"view, reset_view ({slices(args.points)} threads a cloud)", ms, _view_diff(out, ref_view)))
     for th in args.threads:
         ms, out = timed(lambda th=th: view_threads(th, M, t, obj, bank_p, bank_n), args.iters, dev)
         rows.append((f"view, {th} threads a cloud", ms, _view_diff(out, ref_view)))
@@ -194,7 +194,7 @@ def main(argv=None):
     ref_mom = _torch_moments(pts, wts, vis)
     rows.append(("moments, torch step" + (" (compiled)" if compiled else ""), ms, 0.0))
     ms, out = timed(lambda: moment_sums(ones, pts, nrm, K), args.iters, dev)
-    rows.append(("moments, moment_sums (32 threads a cloud)", ms, _mom_diff(out, ref_mom)))
+    rows.append((f"moments, moment_sums ({slices(args.points)} threads a cloud)", ms, _mom_diff(out, ref_mom)))
     for th in args.threads:
         ms, out = timed(lambda th=th: moments_threads(th, pts, nrm), args.iters, dev)
         rows.append((f"moments, {th} threads a cloud", ms, _mom_diff(out, ref_mom)))

@@ -4,8 +4,9 @@ A sync-free partial reset (``siglona.envs.batched.SyncFreeReset``) runs every st
 world and keeps the result of the worlds that ended only. Its observation's costly part is the
 object's cloud in the camera frame ([N, P, 3] points and normals, P = 1000) and the count of its
 visible points: computed in torch, that is the work of the step's own view a second time, every
-step. :func:`reset_view` launches one thread per world and slice of 32 points (32 apart, so that
-a warp's threads write neighbouring points); the threads of worlds outside the mask return at
+step. :func:`reset_view` launches one thread per world and slice of up to ``CHUNK`` points (16
+threads a cloud of 1000 points, a slice's points 16 apart, so that a warp's threads write
+neighbouring points); the threads of worlds outside the mask return at
 once, so a step with a few resets costs a few worlds' work, with no host read and no
 data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``. With every world
 in the mask it is the step's view in one pass (``env.warp_perception``), where the compiled torch

@@ -2,9 +2,9 @@
 Points' partial reset of the reset rows only (``SigmaPointTransform(masked_reset=True)``), and
 their step over every row (``warp_step=True``).
 
-One thread per row and per slice of 32 points (the slice's points are 32 apart, so that the
-threads of a warp read neighbouring points) adds its points' shares into its row's sums (atomic
-adds); the threads of rows outside the mask return at once, so a partial reset that runs every
+One thread per row and per slice of up to ``CHUNK`` points (16 threads a cloud of 1000 points; a
+slice's points are 16 apart, so that the threads of a warp read neighbouring points) adds its
+points' shares into its row's sums (atomic adds); the threads of rows outside the mask return at once, so a partial reset that runs every
 step over every row (a sync-free reset) costs the reset rows' work only, with no host read and no
 data-dependent shape. One pass over the cloud: the second moments are summed about the row's
 first point (the shifted form of the covariance, which keeps float32's rounding relative to the
@@ -36,7 +36,12 @@ def visible_weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: 
     return -1.0
 
 
-CHUNK = 32  # points a thread adds up: a launch of rows x ceil(P / 32) threads
+# Points a thread adds up: a launch of rows x ceil(P / CHUNK) threads. 64 (16 threads a cloud of
+# 1000 points) after benchmarks/perception_kernels.py on one H100 at 8192 clouds (forty-fourth
+# session): the moments at 16 threads a cloud took 0.343 ms a call, at 32 0.380 ms (0.405 ms for
+# this kernel at CHUNK = 32), at 8 and 64 0.400 and 0.438 ms; the view 0.259 ms at 16, 0.276-0.305
+# ms at the others (0.289 ms for reset_view at CHUNK = 32).
+CHUNK = 64
 
 
 def slices(npts: int) -> int:
