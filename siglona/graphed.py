@@ -29,7 +29,13 @@ What a graph needs from the env, and how this module gets or checks it:
   :func:`tensor_state` lists every tensor attribute reachable from the env and the policy; after
   the last step every attribute that the rollout rebound is copied back into the tensor it held
   before (captured too) and the attribute is set back to it. Containers of state must be
-  updated in place: a dict or list of tensors that a step replaces turns the graph off.
+  updated in place: a dict or list of tensors that a step replaces turns the graph off. The
+  collector keeps those tensors, and before each replay it hands in the state that eager use of
+  the env or the policy rebound since the last batch (an eager step between batches: its values
+  are copied into the captured tensors, and the attributes set back to them). Without that, the
+  captured tensors were freed and reused by other allocations while the graph still read and
+  wrote them: an illegal memory access in the forty-fourth session's profile, which steps the
+  env eagerly between the capture and the replays.
 * **Python state.** A Python number that the step changes (a ring index kept as an ``int``) would
   be frozen at its capture value, and so would a TensorDict attribute the step replaces. The
   eager warm-up batches compare every number attribute (and which TensorDicts are held) before
@@ -243,6 +249,9 @@ class _StateHandOver:
         self.entries = [(o, k, t, p) for o, k, t, p in tensor_state(roots) if not isinstance(t, nn.Parameter)]
 
     def restore(self):
+        """Every attribute that holds another tensor than at construction (a rollout's new state,
+        or an eager step's between batches): its value copied into the tensor held before, and the
+        attribute set back to that tensor."""
         moved = []
         for owner, key, before, path in self.entries:
             now = _get(owner, key)
@@ -251,7 +260,8 @@ class _StateHandOver:
             if not isinstance(now, torch.Tensor) or now.shape != before.shape or now.dtype != before.dtype:
                 got = f"{tuple(now.shape)} {now.dtype}" if isinstance(now, torch.Tensor) else type(now).__name__
                 raise RuntimeError(f"graphed collection: the state {path} changed from {tuple(before.shape)} "
-                                   f"{before.dtype} to {got} in a rollout; a graph cannot carry it")
+                                   f"{before.dtype} to {got} (in a rollout, or an eager use of the env between "
+                                   "batches); a graph cannot carry it")
             moved.append((owner, key, before, now))
         # a new value that lives in the memory of another entry's old one (``prev = cur``) is read
         # before that memory is written
@@ -304,6 +314,7 @@ class GraphedCollector:
         self._roots = [("env", env), ("policy", policy)]
         self._carrier: TensorDictBase | None = None
         self._graph = None
+        self._state: _StateHandOver | None = None  # the tensors the graph reads and writes as state
         self._side = None  # the stream of the last warm-up batch and of the capture
         self._batch: TensorDictBase | None = None
         self.batches = 0
@@ -400,7 +411,7 @@ class GraphedCollector:
             _release_generators([*gens, torch.cuda.default_generators[index]])
             raise
         current.wait_stream(side)
-        self._graph, self._batch = g, batch
+        self._graph, self._batch, self._state = g, batch, hand
 
     def _side_stream(self):
         if self._side is None:
@@ -426,6 +437,7 @@ class GraphedCollector:
     def next_batch(self) -> TensorDictBase:
         """The next batch: eager for the warm-up, then captured once and replayed."""
         if self._graph is not None:
+            self._state.restore()  # what an eager step since the last batch rebound: into the graph's tensors
             self._graph.replay()
             self.batches += 1
             return self._batch
@@ -466,4 +478,4 @@ class GraphedCollector:
             yield self.next_batch()
 
     def shutdown(self):
-        self._graph = self._batch = None
+        self._graph = self._batch = self._state = None

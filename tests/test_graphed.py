@@ -10,8 +10,8 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torch import nn
 
-from siglona.graphed import (GraphedCollector, Identity, _StateHandOver, generators, python_state, sync_debug,
-                             tensor_state)
+from siglona.graphed import (GraphedCollector, Identity, _get, _StateHandOver, generators, python_state,
+                             sync_debug, tensor_state)
 
 from _dummy_env import requires_cuda
 from _graph_env import graph_test_env
@@ -249,6 +249,34 @@ def test_rollouts_with_the_hand_over_equal_a_plain_loop(extra):
     assert set(torchrl_batch.keys(True, True)) == set(got[0].keys(True, True))
 
 
+def test_a_replay_reads_the_state_that_an_eager_step_left_between_batches():
+    """An eager step of the env between two batches (the profile steps it between the capture and
+    the replays) rebinds the transforms' state to new tensors; before each replay the collector
+    copies it into the tensors that the graph reads, which it holds. A stand-in graph (CPU)
+    records at its replay whether each attribute holds its captured tensor, and its value."""
+    env, actor = _build()
+    col = GraphedCollector(env, actor, 4, graph=False)
+    col.next_batch(), col.next_batch()
+    hand = _StateHandOver(col._roots)  # the state tensors as the capture takes them
+    seen = {}
+
+    class _Replay:
+        def replay(self):
+            seen.update({p: (_get(o, k) is b, b.clone()) for o, k, b, p in hand.entries})
+
+    col._graph, col._state, col._batch = _Replay(), hand, "the batch"
+    with torch.no_grad():
+        env.rand_step(env.reset())
+    moved = [p for o, k, b, p in hand.entries if _get(o, k) is not b]
+    assert len(moved) >= 5, f"precondition: the eager step rebinds the transforms' state, got {moved}"
+    now = {p: _get(o, k).clone() for o, k, _, p in hand.entries}
+    assert col.next_batch() == "the batch" and col.batches == 3
+    assert set(seen) == set(now)
+    for p, (bound, value) in seen.items():
+        assert bound, p
+        torch.testing.assert_close(value, now[p], rtol=0, atol=0, equal_nan=True, msg=p)
+
+
 @pytest.mark.parametrize("mode", ["sim50", "kf5hz", "raw5hz"])
 def test_no_perception_mode_keeps_state_in_python_numbers(mode):
     """The warm-up's check on every perception mode: a rollout changes no Python number (the
@@ -362,13 +390,19 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
 
 
 @requires_cuda
-@pytest.mark.parametrize("masked_reset,warp_perception", [(False, False), (True, False), (True, True)],
-                         ids=["torch", "masked-reset", "warp-perception"])
-def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception):  # pragma: no cover - CUDA only
+@pytest.mark.parametrize("masked_reset,warp_perception,between",
+                         [(False, False, False), (True, False, False), (True, True, False), (True, True, True)],
+                         ids=["torch", "masked-reset", "warp-perception", "warp-perception-eager-steps-between"])
+def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception, between):  # pragma: no cover - CUDA only
     """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
     1-2 are the warm-up), every key within the GPU's own run-to-run spread, with resets at every
     step; with ``env.masked_reset=true`` too (the reset's view and Sigma Points in Warp kernels
-    that skip the worlds not reset), and with ``env.warp_perception=true`` (the step's as well)."""
+    that skip the worlds not reset), and with ``env.warp_perception=true`` (the step's as well).
+    ``between``: after the first replay, a reset and 3 eager steps of the env outside the
+    collector (as the profile runs), which rebind the transforms' state; the next replays must
+    read what they left."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     batches = {}
     for name, graph in (("eager", False), ("eager again", False), ("graph", True)):
         env, actor = graph_test_env("cuda", masked_reset=masked_reset, warp_perception=warp_perception)
@@ -376,7 +410,14 @@ def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception): 
         # 4 steps a batch: on an H200 two eager runs stayed within 2.1e-4 for 24 steps, then a few
         # worlds parted by up to 0.78 (contacts amplify the GPU's nondeterminism); 20 steps stay short of that
         col = GraphedCollector(env, actor, 4, graph=graph)
-        batches[name] = [col.next_batch().clone() for _ in range(5)]
+        batches[name] = []
+        for i in range(5):
+            batches[name].append(col.next_batch().clone())
+            if between and i == 2:
+                with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                    td = env.reset()
+                    for _ in range(3):
+                        _, td = env.step_and_maybe_reset(actor(td))
         if graph:
             assert col.captured, "the capture fell back to eager"
     # two eager runs show how far the GPU's own nondeterminism (contact order, atomics) moves a
