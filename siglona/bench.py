@@ -18,7 +18,8 @@ measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
   times the compiled loss with the policy as training runs it by default)
 
 The SigLoMa rows use the task's defaults, so on CUDA its step after the physics is compiled
-(``task.compile: null``); ``--set task.compile=false`` times the eager step.
+(``task.compile: null``); ``--set task.compile=false`` times the eager step. Every task and size
+compiles its functions anew (``torch._dynamo.reset()``), with static shapes as one training run.
 """
 
 from __future__ import annotations
@@ -76,6 +77,10 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
         over += [f"task.controller={controller}"]
     cfg = _compose(over + list(overrides))
     apply_matmul_precision(cfg, device)
+    # each task and size compiles anew and static, as a training run of one size does: after a first
+    # size, torch.compile's automatic dynamic shapes would compile the loss and the policy call of
+    # every later size (and task) for a symbolic batch
+    torch._dynamo.reset()
     if torch.device(device).type == "cuda":  # the peak below is this task's, not the process's
         import gc
 
