@@ -389,6 +389,52 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
     assert any(not torch.equal(a, b.detach()) for a, b in zip(before, ppo.loss.parameters()))
 
 
+def _within_eager_spread(batches: dict) -> list:
+    """Every key of every batch of ``batches["graph"]`` within twice the spread of the two eager
+    runs (``"eager"``, ``"eager again"``) or 5e-4 of the key's scale, else one failure that says
+    which worlds and steps are off; returns ``(err, spread, batch, key)`` for every key."""
+    worst = []
+    for i in range(len(batches["graph"])):
+        a, b, c = (batches[k][i] for k in ("eager", "eager again", "graph"))
+        assert set(a.keys(True, True)) == set(c.keys(True, True))
+        for key in a.keys(True, True):
+            x, y, z = a[key], b[key], c[key]
+            if not x.numel():
+                continue
+            if not x.dtype.is_floating_point:
+                x, y, z = x.double(), y.double(), z.double()
+            spread, err = float((x - y).abs().max()), float((x - z).abs().max())
+            worst.append((err, spread, i, key))
+            bound = 2.0 * spread + 5e-4 * (1.0 + float(x.abs().max()))
+            if err > bound:  # which worlds and steps are off: a stale read moves most worlds from
+                # the batch's first step, the contacts' nondeterminism a few worlds later on
+                off = ((x - z).abs().reshape(*x.shape[:2], -1).amax(-1) > bound).nonzero().tolist()
+                pytest.fail(f"batch {i}, {key}: {err:.3g} off the eager run, whose two runs differ by {spread:.3g} "
+                            f"(bound {bound:.3g}); {len({w for w, _ in off})} of {x.shape[0]} worlds off, "
+                            f"(world, step) first: {off[:8]}")
+    return worst
+
+
+def test_the_replay_check_passes_the_eager_spread_and_names_the_worlds_off():
+    """The GPU replay test's comparison, on CPU batches [6 worlds, 4 steps]: a replay within the
+    eager runs' spread passes; one world off at one step fails, naming it."""
+    torch.manual_seed(0)
+    eager = [TensorDict({"obs": torch.randn(6, 4, 3), ("next", "done"): torch.zeros(6, 4, 1, dtype=torch.bool)},
+                        [6, 4]) for _ in range(2)]
+    again = [td.clone() for td in eager]
+    for td in again:
+        td["obs"] += 1e-3 * torch.randn(6, 4, 3)
+    graph = [td.clone() for td in eager]
+    for td in graph:
+        td["obs"] += 1e-3 * torch.randn(6, 4, 3)
+    worst = _within_eager_spread({"eager": eager, "eager again": again, "graph": graph})
+    assert sorted((i, str(key)) for _, _, i, key in worst) == [(0, "('next', 'done')"), (0, "obs"),
+                                                                (1, "('next', 'done')"), (1, "obs")]
+    graph[1]["obs"][2, 3, 1] += 0.5
+    with pytest.raises(pytest.fail.Exception, match=r"batch 1, obs: .* 1 of 6 worlds off, \(world, step\) first: \[\[2, 3\]\]"):
+        _within_eager_spread({"eager": eager, "eager again": again, "graph": graph})
+
+
 @requires_cuda
 @pytest.mark.parametrize("masked_reset,warp_perception,between",
                          [(False, False, False), (True, False, False), (True, True, False), (True, True, True)],
@@ -427,18 +473,7 @@ def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception, b
     # `proprio` within 24 steps, while this pair differed by 7.7e-5 where the replay was 6.9e-4
     # off. The stale reads this test found (0.041 in critic_obs, 0.096 in sigma_points, 0.010 in
     # T_world_cam, from the first step) are above it at the scales of those keys.
-    worst = []
-    for i in range(5):
-        a, b, c = (batches[k][i] for k in ("eager", "eager again", "graph"))
-        assert set(a.keys(True, True)) == set(c.keys(True, True))
-        for key in a.keys(True, True):
-            x, y, z = a[key], b[key], c[key]
-            if not x.dtype.is_floating_point:
-                x, y, z = x.double(), y.double(), z.double()
-            spread = float((x - y).abs().max()) if x.numel() else 0.0
-            err = float((x - z).abs().max()) if x.numel() else 0.0
-            worst.append((err, spread, i, key))
-            assert err <= 2.0 * spread + 5e-4 * (1.0 + float(x.abs().max())), (i, key, err, spread)
+    worst = _within_eager_spread(batches)
     # sorted on the numbers: keys are strings or tuples, which do not compare with each other
     print("largest differences to the eager run (graph, eager again, batch, key):",
           sorted(worst, key=lambda w: w[:3], reverse=True)[:5])
