@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .reduce import world_cumsum, world_sum
+
 INIT_UNIFORM, INIT_NEAR, INIT_REPLAY = 0, 1, 2
 
 
@@ -72,17 +74,17 @@ class ActiveSamplingCurriculum:
     def record(self, done: torch.Tensor, success: torch.Tensor, failed: torch.Tensor,
                init_state: torch.Tensor):
         """Update the running success rate with finished episodes and store failed starts."""
-        n_done = done.float().sum()
-        rate = (success & done).float().sum() / n_done.clamp_min(1.0)
+        n_done = world_sum(done.float())
+        rate = world_sum((success & done).float()) / n_done.clamp_min(1.0)
         # Exponential moving average weighted by how many episodes finished.
         w = 1.0 - (1.0 - self.cfg.success_ema) ** n_done
         self.success_rate.copy_(self.success_rate + w * (rate - self.success_rate))
         fail = failed & done
-        order = torch.cumsum(fail.long(), 0) - 1
+        order = world_cumsum(fail.long()) - 1
         slot = (self.ptr + order) % self.cfg.replay_size
         slot = torch.where(fail, slot, torch.full_like(slot, self.cfg.replay_size))  # scratch row
         self._rows.index_put_((slot,), init_state.to(self._rows.dtype))
-        k = fail.long().sum()
+        k = world_sum(fail.long())
         self.ptr.copy_((self.ptr + k) % self.cfg.replay_size)
         self.count.copy_(self.count + k)
 

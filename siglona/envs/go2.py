@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import mujoco
 import torch
 
+from .reduce import world_sum
 from .robot import CALF_BODIES, FOOT_GEOMS, JOINT_NAMES, THIGH_BODIES, RobotConfig, build_go2_model
 from .rotations import quat_from_euler_zyx, quat_rotate, quat_rotate_inverse
 from .sim import SimConfig, WarpSim
@@ -206,7 +207,7 @@ class Go2:
 
     def diverged(self) -> torch.Tensor:
         bad = self.sim.diverged()
-        self.num_diverged += bad.sum()
+        self.num_diverged += world_sum(bad)
         return bad
 
     # -- resets --------------------------------------------------------------------------------

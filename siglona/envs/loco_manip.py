@@ -25,6 +25,7 @@ from .batched import BatchedEnv
 from .curriculum import INIT_NEAR, INIT_REPLAY, INIT_UNIFORM, ActiveSamplingCurriculum, ASCConfig
 from .go2 import RandomizationConfig
 from .object_bank import ObjectBank, ObjectSetConfig
+from .reduce import world_sum
 from .robot import RobotConfig, cam_rotation_base_cv
 from .rotations import euler_zyx, make_transform, quat_from_euler_zyx, quat_rotate, quat_to_mat
 from .sim import SimConfig
@@ -591,14 +592,14 @@ class LocoManipEnv(BatchedEnv):
     def _record(self, done, succeeded, failed):
         d = done.float()
         onehot = self._task_onehot() * d.unsqueeze(-1)
-        self._stats["episodes"] += onehot.sum(0)
-        self._stats["success"] += (onehot * succeeded.float().unsqueeze(-1)).sum(0)
-        self._stats["failure"] += (onehot * failed.float().unsqueeze(-1)).sum(0)
-        self._stats["length"] += (self.step_count.float() * d).sum()
-        self._stats["terms"] += (self.ep_terms * d.unsqueeze(-1)).sum(0)
+        self._stats["episodes"] += world_sum(onehot)
+        self._stats["success"] += world_sum(onehot * succeeded.float().unsqueeze(-1))
+        self._stats["failure"] += world_sum(onehot * failed.float().unsqueeze(-1))
+        self._stats["length"] += world_sum(self.step_count.float() * d)
+        self._stats["terms"] += world_sum(self.ep_terms * d.unsqueeze(-1))
         uniform = onehot * (self.init_mode == INIT_UNIFORM).float().unsqueeze(-1)
-        self._stats["uniform_episodes"] += uniform.sum(0)
-        self._stats["uniform_success"] += (uniform * succeeded.float().unsqueeze(-1)).sum(0)
+        self._stats["uniform_episodes"] += world_sum(uniform)
+        self._stats["uniform_success"] += world_sum(uniform * succeeded.float().unsqueeze(-1))
 
     def pop_stats(self) -> dict[str, float]:
         """Means over the episodes finished since the last call (one host sync)."""

@@ -16,6 +16,7 @@ from torchrl.data import Composite, Unbounded
 
 from .batched import BatchedEnv
 from .go2 import Go2, InitConfig, ProprioConfig, ProprioHistory, RandomizationConfig
+from .reduce import world_sum
 from .robot import RobotConfig
 from .sim import SimConfig
 
@@ -319,10 +320,10 @@ class LocomotionEnv(BatchedEnv):
 
     def _record(self, done: torch.Tensor):
         d = done.float()
-        self._stats["episodes"] += d.sum()
-        self._stats["length"] += (self.step_count.float() * d).sum()
-        self._stats["terms"] += (self.ep_terms * d.unsqueeze(-1)).sum(0)
-        self._stats["fell"] += ((self.step_count < self.max_steps).float() * d).sum()
+        self._stats["episodes"] += world_sum(d)
+        self._stats["length"] += world_sum(self.step_count.float() * d)
+        self._stats["terms"] += world_sum(self.ep_terms * d.unsqueeze(-1))
+        self._stats["fell"] += world_sum((self.step_count < self.max_steps).float() * d)
 
     def pop_stats(self) -> dict[str, float]:
         """Means over the episodes finished since the last call (one host sync)."""
