@@ -7,8 +7,8 @@ reduces a dimension of up to 8192 elements in one Triton program when the result
 elements (``InductorChoices.reduction_split_factor``: no split below that size on GPUs before
 compute capability 10), and it may fuse the per-world work that feeds the sum into that
 program: at 8192 worlds a sum into three numbers would then run the success test of every world,
-Euler angles included, on one SM. Reducing each chunk of ``WORLDS_PER_CHUNK`` worlds first gives one program
-per chunk. Integer counts come out the same; float sums are added in another order.
+Euler angles included, on one SM. Reducing each chunk of ``WORLDS_PER_CHUNK`` worlds first gives
+one program per chunk. Integer counts come out the same; float sums are added in another order.
 """
 
 from __future__ import annotations
