@@ -5,8 +5,9 @@ moments, at ``--nworld`` clouds of ``--points`` points.
 Rows: the compiled torch step (what ``env.warp_perception=false`` runs; eager on the CPU unless
 ``--compile``), the package's Warp kernels (``siglona.envs.view.reset_view``,
 ``siglona.transforms._masked.moment_sums``: ``slices(points)`` threads a cloud, 16 for 1000 points,
-what ``env.warp_perception=true`` runs), and the same arithmetic with ``--threads`` threads a cloud (kernels of this script, the
-thread count a launch argument), to see whether fewer atomic adds into a cloud's sums pay. Each row
+what ``env.warp_perception=true`` runs), and the same kernels with ``--threads`` threads a cloud
+(their ``threads`` argument), to see whether fewer atomic adds into a cloud's sums pay: ``CHUNK``
+in ``siglona/transforms/_masked.py`` sets the default (points a thread). Each row
 gives ms a call (median of ``--iters``), its ratio to the torch row, the cloud's bytes read or
 written per second, and its largest difference to the torch row's result.
 
@@ -20,72 +21,13 @@ import statistics
 import time
 
 import torch
-import warp as wp
 
-from siglona.envs.view import _finite, reset_view
+from siglona.envs.view import reset_view
 from siglona.transforms import PinholeIntrinsics, compute_sigma_points, visibility_weights
 from siglona.transforms._geometry import rotate_vectors
-from siglona.transforms._masked import moment_sums, moments_from_sums, slices, visible_weight
-from siglona.warp_launch import launch
+from siglona.transforms._masked import moment_sums, moments_from_sums, slices
 
 K = PinholeIntrinsics()
-
-# The package's two kernels (siglona/envs/view.py, siglona/transforms/_masked.py) with the thread
-# count a cloud as a launch argument instead of the constant CHUNK. They are copies on purpose: the
-# package's kernels stay the code that the GPU timed, and these let another GPU or cloud size
-# choose its CHUNK (the forty-fourth session's H100 chose 16 threads a cloud, CHUNK = 64).
-
-
-@wp.kernel
-def _view_t(rot: wp.array(dtype=wp.mat33), shift: wp.array(dtype=wp.vec3), obj: wp.array(dtype=wp.int32),
-            bank_points: wp.array2d(dtype=wp.vec3), bank_normals: wp.array2d(dtype=wp.vec3), threads: int,
-            fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float,
-            points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3), count: wp.array(dtype=wp.int32)):
-    w, c = wp.tid()
-    o = obj[w]
-    M = rot[w]
-    t = shift[w]
-    seen = int(0)
-    for i in range(c, points.shape[1], threads):
-        p = _finite(M * bank_points[o, i] + t)
-        n = _finite(M * bank_normals[o, i])
-        points[w, i] = p
-        normals[w, i] = n
-        if visible_weight(p, n, fx, fy, cx, cy, width, height, near) >= 0.0:
-            seen += 1
-    wp.atomic_add(count, w, seen)
-
-
-@wp.kernel
-def _moments_t(points: wp.array2d(dtype=wp.vec3), normals: wp.array2d(dtype=wp.vec3), threads: int,
-               fx: float, fy: float, cx: float, cy: float, width: float, height: float, near: float,
-               count: wp.array(dtype=wp.int32), total: wp.array(dtype=float), origin: wp.array(dtype=wp.vec3),
-               first: wp.array(dtype=wp.vec3), second: wp.array(dtype=wp.mat33)):
-    w, c = wp.tid()
-    o = points[w, 0]
-    if c == 0:
-        origin[w] = o
-    seen = int(0)
-    tot = float(0.0)
-    s = wp.vec3(0.0)
-    ss = wp.mat33(0.0)
-    for i in range(c, points.shape[1], threads):
-        p = points[w, i]
-        wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
-        if wt >= 0.0:
-            seen += 1
-            d = p - o
-            tot += wt
-            s += wt * d
-            ss += wp.outer(wt * d, d)
-    wp.atomic_add(count, w, seen)
-    wp.atomic_add(total, w, tot)
-    wp.atomic_add(first, w, s)
-    wp.atomic_add(second, w, ss)
-
-
-def _cam():
-    return [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), 1e-3]
 
 
 def view_torch(M, t, obj, bank_p, bank_n):
@@ -97,16 +39,9 @@ def view_torch(M, t, obj, bank_p, bank_n):
 
 
 def view_threads(threads, M, t, obj, bank_p, bank_n):
-    n, p = obj.shape[0], bank_p.shape[1]
-    pts = torch.empty(n, p, 3, device=bank_p.device)
-    nrm = torch.empty_like(pts)
-    count = torch.zeros(n, dtype=torch.int32, device=bank_p.device)
-    wp.init()
-    launch(_view_t, (n, threads), [
-        wp.from_torch(M, dtype=wp.mat33), wp.from_torch(t, dtype=wp.vec3), wp.from_torch(obj),
-        wp.from_torch(bank_p, dtype=wp.vec3), wp.from_torch(bank_n, dtype=wp.vec3), threads, *_cam(),
-        wp.from_torch(pts, dtype=wp.vec3), wp.from_torch(nrm, dtype=wp.vec3), wp.from_torch(count)], bank_p.device)
-    return pts, nrm, count
+    """The package's view kernel over every world with ``threads`` threads a cloud."""
+    ones = torch.ones(obj.shape[0], dtype=torch.uint8, device=bank_p.device)
+    return reset_view(ones, M, t, obj, bank_p, bank_n, K, threads=threads)
 
 
 def moments_torch(points, normals, alpha):
@@ -116,17 +51,9 @@ def moments_torch(points, normals, alpha):
 
 
 def moments_threads(threads, points, normals):
-    b = points.shape[0]
-    dev = points.device
-    z = lambda *s: torch.zeros(b, *s, device=dev)  # noqa: E731
-    count = torch.zeros(b, dtype=torch.int32, device=dev)
-    total, origin, first, second = z(), z(3), z(3), z(3, 3)
-    wp.init()
-    launch(_moments_t, (b, threads), [
-        wp.from_torch(points, dtype=wp.vec3), wp.from_torch(normals, dtype=wp.vec3), threads, *_cam(),
-        wp.from_torch(count), wp.from_torch(total), wp.from_torch(origin, dtype=wp.vec3),
-        wp.from_torch(first, dtype=wp.vec3), wp.from_torch(second, dtype=wp.mat33)], dev)
-    return count, total, origin, first, second
+    """The package's moments kernel over every row with ``threads`` threads a cloud."""
+    ones = torch.ones(points.shape[0], dtype=torch.uint8, device=points.device)
+    return moment_sums(ones, points, normals, K, threads=threads)
 
 
 def clouds(nworld, npts, device, seed=0):
@@ -170,7 +97,6 @@ def main(argv=None):
     dev = args.device
     cuda = torch.device(dev).type == "cuda"
     n = args.nworld or (8192 if cuda else 256)
-    wp.init()
     M, t, obj, bank_p, bank_n = clouds(n, args.points, dev)
     alpha = torch.full((n,), 1.2, device=dev)
     compiled = cuda or args.compile
@@ -186,7 +112,7 @@ def main(argv=None):
     ms, out = timed(lambda: reset_view(ones, M, t, obj, bank_p, bank_n, K), args.iters, dev)
     rows.append((f"view, reset_view ({slices(args.points)} threads a cloud)", ms, _view_diff(out, ref_view)))
     for th in args.threads:
-        ms, out = timed(lambda th=th: view_threads(th, M, t, obj, bank_p, bank_n), args.iters, dev)
+        ms, out = timed(lambda th=th: reset_view(ones, M, t, obj, bank_p, bank_n, K, threads=th), args.iters, dev)
         rows.append((f"view, {th} threads a cloud", ms, _view_diff(out, ref_view)))
     pts, nrm = ref_view[0].contiguous(), ref_view[1].contiguous()
     ms, ref_sig = timed(lambda: mt(pts, nrm, alpha), args.iters, dev)
@@ -196,7 +122,7 @@ def main(argv=None):
     ms, out = timed(lambda: moment_sums(ones, pts, nrm, K), args.iters, dev)
     rows.append((f"moments, moment_sums ({slices(args.points)} threads a cloud)", ms, _mom_diff(out, ref_mom)))
     for th in args.threads:
-        ms, out = timed(lambda th=th: moments_threads(th, pts, nrm), args.iters, dev)
+        ms, out = timed(lambda th=th: moment_sums(ones, pts, nrm, K, threads=th), args.iters, dev)
         rows.append((f"moments, {th} threads a cloud", ms, _mom_diff(out, ref_mom)))
 
     name = torch.cuda.get_device_name(dev) if cuda else "cpu"

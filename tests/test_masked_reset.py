@@ -47,6 +47,18 @@ def test_masked_moments_give_the_sigma_points_of_the_rows_of_the_mask():
     assert valid[[0, 2, 3]].all() and not valid[5]
 
 
+def test_kernels_threads_argument_bad_value():
+    from siglona.envs.view import reset_view
+    from siglona.transforms._masked import moment_sums
+
+    pts = torch.zeros(2, 10, 3)
+    with pytest.raises(ValueError, match=r"threads must be a positive int \(threads a cloud\), got 0"):
+        moment_sums(torch.ones(2, dtype=torch.bool), pts, pts, K, threads=0)
+    with pytest.raises(ValueError, match=r"threads must be a positive int \(threads a cloud\), got 2.5"):
+        reset_view(torch.ones(2, dtype=torch.bool), torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3),
+                   torch.zeros(2, dtype=torch.int32), pts, pts, K, threads=2.5)
+
+
 @pytest.mark.parametrize("rows", [[2], [0, 3, 5], list(range(8))])
 def test_sigma_points_masked_reset_equals_the_unmasked_one_at_the_reset_rows(rows):
     rng = np.random.default_rng(11)

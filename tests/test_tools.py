@@ -1,6 +1,6 @@
 """The tools: tools/device/pack.py (checkpoints into tars under the returned-file limit),
 tools/failure_modes.py (how table 1's trials end), benchmarks/op_counts.py's counter and the
-kernel variants of benchmarks/perception_kernels.py."""
+kernels of benchmarks/perception_kernels.py at other thread counts."""
 
 import importlib.util
 import tarfile
@@ -24,8 +24,8 @@ def _pack():
 
 @pytest.mark.parametrize("threads", [8, 64])
 def test_perception_kernel_variants_compute_the_torch_view_and_moments(threads):
-    # the benchmark's kernels with another thread count a cloud: the env's torch view and the
-    # transform's torch moments, which the benchmark times them against
+    # the package's kernels with another thread count a cloud, as the benchmark runs them: the
+    # env's torch view and the transform's torch moments, which the benchmark times them against
     import torch
 
     pk = _load("perception_kernels", ROOT / "benchmarks" / "perception_kernels.py")

@@ -3,8 +3,9 @@ Points' partial reset of the reset rows only (``SigmaPointTransform(masked_reset
 their step over every row (``warp_step=True``).
 
 One thread per row and per slice of up to ``CHUNK`` points (16 threads a cloud of 1000 points; a
-slice's points are 16 apart, so that the threads of a warp read neighbouring points) adds its
-points' shares into its row's sums (atomic adds); the threads of rows outside the mask return at once, so a partial reset that runs every
+slice's points are 16 apart, so that the threads of a warp read neighbouring points; ``threads``
+picks another count) adds its points' shares into its row's sums (atomic adds); the threads of
+rows outside the mask return at once, so a partial reset that runs every
 step over every row (a sync-free reset) costs the reset rows' work only, with no host read and no
 data-dependent shape. One pass over the cloud: the second moments are summed about the row's
 first point (the shifted form of the covariance, which keeps float32's rounding relative to the
@@ -36,17 +37,26 @@ def visible_weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: 
     return -1.0
 
 
-# Points a thread adds up: a launch of rows x ceil(P / CHUNK) threads. 64 (16 threads a cloud of
-# 1000 points) after benchmarks/perception_kernels.py on one H100 at 8192 clouds (forty-fourth
-# session): the moments at 16 threads a cloud took 0.343 ms a call, at 32 0.380 ms (0.405 ms for
-# this kernel at CHUNK = 32), at 8 and 64 0.400 and 0.438 ms; the view 0.259 ms at 16, 0.276-0.305
-# ms at the others (0.289 ms for reset_view at CHUNK = 32).
+# Points a thread adds up by default: a launch of rows x ceil(P / CHUNK) threads. 64 (16 threads a
+# cloud of 1000 points) after benchmarks/perception_kernels.py on one H100 at 8192 clouds
+# (forty-fourth session): the moments at 16 threads a cloud took 0.343 ms a call, at 32 0.380 ms
+# (0.405 ms for this kernel at CHUNK = 32), at 8 and 64 0.400 and 0.438 ms; the view 0.259 ms at
+# 16, 0.276-0.305 ms at the others (0.289 ms for reset_view at CHUNK = 32).
 CHUNK = 64
 
 
 def slices(npts: int) -> int:
     """Threads per row of a cloud of ``npts`` points (each takes every ``slices``-th point)."""
     return (npts + CHUNK - 1) // CHUNK
+
+
+def thread_count(threads: int | None, npts: int) -> int:
+    """``threads`` (threads a row, a positive int), or :func:`slices` of ``npts`` if None."""
+    if threads is None:
+        return slices(npts)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be a positive int (threads a cloud), got {threads!r}")
+    return threads
 
 
 def uint8_mask(mask: torch.Tensor, rows: int) -> torch.Tensor:
@@ -58,15 +68,13 @@ def uint8_mask(mask: torch.Tensor, rows: int) -> torch.Tensor:
 
 @wp.kernel
 def _moments_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3),
-                    normals: wp.array2d(dtype=wp.vec3), fx: float, fy: float, cx: float, cy: float, width: float,
-                    height: float, near: float, count: wp.array(dtype=wp.int32), total: wp.array(dtype=float),
+                    normals: wp.array2d(dtype=wp.vec3), threads: int, fx: float, fy: float, cx: float, cy: float,
+                    width: float, height: float, near: float, count: wp.array(dtype=wp.int32), total: wp.array(dtype=float),
                     origin: wp.array(dtype=wp.vec3), first: wp.array(dtype=wp.vec3),
                     second: wp.array(dtype=wp.mat33)):
     w, c = wp.tid()
     if mask[w] == wp.uint8(0):
         return
-    npts = points.shape[1]
-    stride = (npts + CHUNK - 1) // CHUNK
     o = points[w, 0]
     if c == 0:
         origin[w] = o
@@ -74,17 +82,15 @@ def _moments_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.
     tot = float(0.0)
     s = wp.vec3(0.0)
     ss = wp.mat33(0.0)
-    for j in range(CHUNK):
-        i = j * stride + c
-        if i < npts:
-            p = points[w, i]
-            wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
-            if wt >= 0.0:
-                seen += 1
-                d = p - o
-                tot += wt
-                s += wt * d
-                ss += wp.outer(wt * d, d)
+    for i in range(c, points.shape[1], threads):
+        p = points[w, i]
+        wt = visible_weight(p, normals[w, i], fx, fy, cx, cy, width, height, near)
+        if wt >= 0.0:
+            seen += 1
+            d = p - o
+            tot += wt
+            s += wt * d
+            ss += wp.outer(wt * d, d)
     wp.atomic_add(count, w, seen)
     wp.atomic_add(total, w, tot)
     wp.atomic_add(first, w, s)
@@ -92,13 +98,14 @@ def _moments_kernel(mask: wp.array(dtype=wp.uint8), points: wp.array2d(dtype=wp.
 
 
 def moment_sums(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor, intrinsics: PinholeIntrinsics,
-                near: float = 1e-3) -> tuple[torch.Tensor, ...]:
+                near: float = 1e-3, threads: int | None = None) -> tuple[torch.Tensor, ...]:
     """The sums of the rows of ``mask`` ([B] bool or uint8) of the clouds ``points`` / ``normals``
     ``[B, N, 3]`` (float32), each point with the weight of
     :func:`siglona.transforms.visibility_weights`, in one kernel: ``(count [B] int32, total [B],
     origin [B, 3], first [B, 3], second [B, 3, 3])``: the visible points, their weights' sum, the
     row's first point ``o`` and the weighted sums of ``p - o`` and of ``(p - o)(p - o)^T``. Rows
-    outside the mask are zeros. :func:`moments_from_sums` makes the moments of them."""
+    outside the mask are zeros. :func:`moments_from_sums` makes the moments of them. ``threads``:
+    threads a row (default :func:`slices`, ``CHUNK`` points each)."""
     b, n = points.shape[0], points.shape[1]
     dev = points.device
     z = lambda *s: torch.zeros(b, *s, device=dev, dtype=torch.float32)  # noqa: E731
@@ -109,8 +116,9 @@ def moment_sums(mask: torch.Tensor, points: torch.Tensor, normals: torch.Tensor,
     m = wp.from_torch(uint8_mask(mask, b))
     pts, nrm = wp.from_torch(points.contiguous(), dtype=wp.vec3), wp.from_torch(normals.contiguous(), dtype=wp.vec3)
     cam = [float(K.fx), float(K.fy), float(K.cx), float(K.cy), float(K.width), float(K.height), float(near)]
-    launch(_moments_kernel, (b, slices(n)), [
-        m, pts, nrm, *cam, wp.from_torch(count), wp.from_torch(total), wp.from_torch(origin, dtype=wp.vec3),
+    th = thread_count(threads, n)
+    launch(_moments_kernel, (b, th), [
+        m, pts, nrm, th, *cam, wp.from_torch(count), wp.from_torch(total), wp.from_torch(origin, dtype=wp.vec3),
         wp.from_torch(first, dtype=wp.vec3), wp.from_torch(second, dtype=wp.mat33)], dev)
     return count, total, origin, first, second
 
