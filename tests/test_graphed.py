@@ -477,4 +477,6 @@ def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception, b
     # sorted on the numbers: keys are strings or tuples, which do not compare with each other
     print("largest differences to the eager run (graph, eager again, batch, key):",
           sorted(worst, key=lambda w: w[:3], reverse=True)[:5])
-    assert batches["graph"][4]["next", "done"].any()
+    # resets inside the replays (batches 3-5); after ``between``'s full reset no episode of
+    # 0.3 s ends within the last batch, so not every batch has one
+    assert torch.stack([b["next", "done"] for b in batches["graph"][2:]]).any()

@@ -12,8 +12,11 @@
 source "$(dirname "$0")/common.sh"
 if [ "${TEST_S:-200}" -gt 0 ]; then  # TEST_S=0 skips it (timeout 0 would mean no limit)
   timeout ${TEST_S:-200} python -m pytest -q -s -p no:cacheprovider tests/test_graphed.py tests/test_update_graph.py -k replays 2>&1 \
-    | filt | tail -60 > $OUT/graph_test.txt
-  echo "== graph test exit $? at $(el)s" >> $L
+    | filt > /tmp/graph_test.txt
+  rc=${PIPESTATUS[0]}
+  tail -60 /tmp/graph_test.txt > $OUT/graph_test.txt  # and every test's error lines (the tail has the last one's only)
+  grep "^E  \|^FAILED\|^tests/.*Error\|passed\|failed\|largest differences" /tmp/graph_test.txt | cut -c1-700 > $OUT/graph_errors.txt
+  echo "== graph test exit $rc at $(el)s" >> $L
   tail -3 $OUT/graph_test.txt >> $L
   timeout 60 python -m pytest -q -s -p no:cacheprovider tests/test_masked_reset.py -k cuda 2>&1 | filt | tail -20 > $OUT/masked_test.txt
   echo "== masked-reset kernels' CUDA test exit $? at $(el)s" >> $L; tail -2 $OUT/masked_test.txt >> $L
