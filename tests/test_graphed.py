@@ -389,11 +389,13 @@ def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
     assert any(not torch.equal(a, b.detach()) for a, b in zip(before, ppo.loss.parameters()))
 
 
-def _within_eager_spread(batches: dict) -> list:
+def _within_eager_spread(batches: dict, parted: int = 0) -> tuple[list, dict]:
     """Every key of every batch of ``batches["graph"]`` within twice the spread of the two eager
-    runs (``"eager"``, ``"eager again"``) or 5e-4 of the key's scale, else one failure that says
-    which worlds and steps are off; returns ``(err, spread, batch, key)`` for every key."""
-    worst = []
+    runs (``"eager"``, ``"eager again"``) or 5e-4 of the key's scale, in all worlds but at most
+    ``parted`` (those that part from the eager run at any key and batch), else one failure that
+    says which worlds and steps are off. Returns ``(err, spread, batch, key)`` for every key, and
+    for every parted world its first ``(batch, step, key, err)``."""
+    worst, first = [], {}
     for i in range(len(batches["graph"])):
         a, b, c = (batches[k][i] for k in ("eager", "eager again", "graph"))
         assert set(a.keys(True, True)) == set(c.keys(True, True))
@@ -406,18 +408,24 @@ def _within_eager_spread(batches: dict) -> list:
             spread, err = float((x - y).abs().max()), float((x - z).abs().max())
             worst.append((err, spread, i, key))
             bound = 2.0 * spread + 5e-4 * (1.0 + float(x.abs().max()))
-            if err > bound:  # which worlds and steps are off: a stale read moves most worlds from
-                # the batch's first step, the contacts' nondeterminism a few worlds later on
-                off = ((x - z).abs().reshape(*x.shape[:2], -1).amax(-1) > bound).nonzero().tolist()
+            if err <= bound:
+                continue
+            # which worlds and steps are off: a stale read moves most worlds (or all that reset)
+            # from the batch's first step, the contacts' nondeterminism one world now and then
+            off = ((x - z).abs().reshape(*x.shape[:2], -1).amax(-1) > bound).nonzero().tolist()
+            for w, step in off:
+                first.setdefault(w, (i, step, key, err))
+            if len(first) > parted:
                 pytest.fail(f"batch {i}, {key}: {err:.3g} off the eager run, whose two runs differ by {spread:.3g} "
                             f"(bound {bound:.3g}); {len({w for w, _ in off})} of {x.shape[0]} worlds off, "
-                            f"(world, step) first: {off[:8]}")
-    return worst
+                            f"(world, step) first: {off[:8]}; {len(first)} worlds parted in all, {parted} may")
+    return worst, first
 
 
 def test_the_replay_check_passes_the_eager_spread_and_names_the_worlds_off():
     """The GPU replay test's comparison, on CPU batches [6 worlds, 4 steps]: a replay within the
-    eager runs' spread passes; one world off at one step fails, naming it."""
+    eager runs' spread passes; one world off at one step fails, naming it, unless one world may
+    part; a second world that parts fails then."""
     torch.manual_seed(0)
     eager = [TensorDict({"obs": torch.randn(6, 4, 3), ("next", "done"): torch.zeros(6, 4, 1, dtype=torch.bool)},
                         [6, 4]) for _ in range(2)]
@@ -427,12 +435,20 @@ def test_the_replay_check_passes_the_eager_spread_and_names_the_worlds_off():
     graph = [td.clone() for td in eager]
     for td in graph:
         td["obs"] += 1e-3 * torch.randn(6, 4, 3)
-    worst = _within_eager_spread({"eager": eager, "eager again": again, "graph": graph})
+    worst, first = _within_eager_spread({"eager": eager, "eager again": again, "graph": graph})
     assert sorted((i, str(key)) for _, _, i, key in worst) == [(0, "('next', 'done')"), (0, "obs"),
                                                                 (1, "('next', 'done')"), (1, "obs")]
+    assert first == {}
+    runs = {"eager": eager, "eager again": again, "graph": graph}
     graph[1]["obs"][2, 3, 1] += 0.5
-    with pytest.raises(pytest.fail.Exception, match=r"batch 1, obs: .* 1 of 6 worlds off, \(world, step\) first: \[\[2, 3\]\]"):
-        _within_eager_spread({"eager": eager, "eager again": again, "graph": graph})
+    with pytest.raises(pytest.fail.Exception, match=r"batch 1, obs: .* 1 of 6 worlds off, \(world, step\) first: "
+                                                    r"\[\[2, 3\]\]; 1 worlds parted in all, 0 may"):
+        _within_eager_spread(runs)
+    _, first = _within_eager_spread(runs, parted=1)
+    assert list(first) == [2] and first[2][:3] == (1, 3, "obs") and first[2][3] == pytest.approx(0.5, abs=0.01)
+    graph[0]["obs"][4, 0, 0] -= 0.5  # a second world, in an earlier batch
+    with pytest.raises(pytest.fail.Exception, match=r"batch 1, obs: .* 2 worlds parted in all, 1 may"):
+        _within_eager_spread(runs, parted=1)
 
 
 @requires_cuda
@@ -473,10 +489,16 @@ def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception, b
     # `proprio` within 24 steps, while this pair differed by 7.7e-5 where the replay was 6.9e-4
     # off. The stale reads this test found (0.041 in critic_obs, 0.096 in sigma_points, 0.010 in
     # T_world_cam, from the first step) are above it at the scales of those keys.
-    worst = _within_eager_spread(batches)
+    # One world of the 64 may part: on an H200 (forty-sixth session) world 1 alone parted from
+    # the first replay's second step, by 0.0241 in `proprio` where the eager pair differed by
+    # 2.2e-4 (one of two runs of `[warp-perception]`); in a `between` run the eager pair itself
+    # differed by 0.031; the forty-fourth session's failure on an H100 was the same 0.0241 at the
+    # first replay. A contact that closes or not on a rounding. A stale read is wrong wherever the
+    # stale tensor is read: in every world, or in every world that resets (64 / 15 at each step).
+    worst, parted = _within_eager_spread(batches, parted=1)
     # sorted on the numbers: keys are strings or tuples, which do not compare with each other
     print("largest differences to the eager run (graph, eager again, batch, key):",
-          sorted(worst, key=lambda w: w[:3], reverse=True)[:5])
+          sorted(worst, key=lambda w: w[:3], reverse=True)[:5], "; parted worlds (batch, step, key, err):", parted)
     # resets inside the replays (batches 3-5); after ``between``'s full reset no episode of
     # 0.3 s ends within the last batch, so not every batch has one
     assert torch.stack([b["next", "done"] for b in batches["graph"][2:]]).any()
