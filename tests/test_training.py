@@ -211,8 +211,9 @@ def test_each_experiment_differs_from_siglona_only_where_intended(experiment, ex
 
 @pytest.mark.parametrize("experiment", ["siglona", "no_bs_noise"])
 def test_speed_preset_turns_on_the_timed_options_only(experiment, tmp_path):
-    """+speed=graphs sets the opt-in options that the bench timed together on a GPU (README,
-    forty-second and forty-third sessions) and nothing else; on the CPU the graphs refuse by name."""
+    """+speed=graphs sets the opt-in options that the bench's `_compile` rows timed together on a
+    GPU (README, forty-second to forty-sixth sessions; the policy call compiled too) and nothing
+    else; on the CPU the graphs refuse by name."""
     from omegaconf import OmegaConf
 
     base = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}"]), resolve=False))
@@ -221,7 +222,8 @@ def test_speed_preset_turns_on_the_timed_options_only(experiment, tmp_path):
     assert diff == {"task.compile_reset": True, "task.compile_controller": True, "perception.noise.compile": True,
                     "perception.blind_spot.compile": True, "perception.history.compile": True,
                     "env.sync_free_reset": True, "env.masked_reset": True, "env.warp_perception": True,
-                    "algo.cudagraph_rollout": True, "algo.cudagraph_update": True, "algo.amp": "bf16"}
+                    "algo.cudagraph_rollout": True, "algo.cudagraph_update": True, "algo.amp": "bf16",
+                    "algo.compile_policy": True}
     algo = from_dict(PPOConfig, _cfg(["+speed=graphs"]).algo, "algo")
     env = PointMass(n=8)
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)

@@ -31,3 +31,7 @@ algo:
   cudagraph_rollout: true
   cudagraph_update: true
   amp: bf16
+  # the collector's policy call through torch.compile, as the bench's `_compile` rows that the
+  # figures above come from run it (training ran it eagerly before the forty-sixth session: 0.6024x
+  # in one process on an H100, forty-third session)
+  compile_policy: true
