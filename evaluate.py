@@ -6,7 +6,7 @@ from hydra.core.hydra_config import HydraConfig
 
 @hydra.main(config_path="conf", config_name="evaluate", version_base="1.3")
 def main(cfg):
-    from siglona.evaluation import evaluate
+    from siglona.eval.table1 import evaluate
 
     return evaluate(cfg, HydraConfig.get().runtime.output_dir)
 

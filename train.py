@@ -6,7 +6,7 @@ from hydra.core.hydra_config import HydraConfig
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg):
-    from siglona.runner import train
+    from siglona.rl.trainer import train
 
     return train(cfg, HydraConfig.get().runtime.output_dir)
 

@@ -30,6 +30,15 @@ from torch.utils._python_dispatch import TorchDispatchMode
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _package_dir() -> str:
+    """The installed ``siglona`` package's folder: frames are siglona's when their file lies in it,
+    whatever the folder of the checkout is called (a clone named ``siglona`` holds ``tests/`` and
+    ``benchmarks/`` under a ``/siglona/`` path too)."""
+    import siglona
+
+    return str(Path(siglona.__file__).resolve().parent) + "/"
+
+
 class OpCounter(TorchDispatchMode):
     """Counts aten ops, attributed to the innermost siglona function on the stack."""
 
@@ -39,6 +48,7 @@ class OpCounter(TorchDispatchMode):
         self.where = collections.Counter()
         self.bytes = 0  # bytes of the ops' outputs (not of views or empty allocations): what they write
         self.bytes_where = collections.Counter()
+        self.package = _package_dir()
 
     @classmethod
     def ignore_compile_internals(cls) -> bool:
@@ -46,9 +56,8 @@ class OpCounter(TorchDispatchMode):
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         self.total += 1
-        frames = [f for f in traceback.extract_stack(limit=40)
-                  if "/siglona/" in f.filename and "site-packages" not in f.filename]
-        where = f"{frames[-1].filename.split('/siglona/')[-1]}:{frames[-1].name}" if frames else "torchrl / tensordict"
+        frames = [f for f in traceback.extract_stack(limit=40) if f.filename.startswith(self.package)]
+        where = f"{frames[-1].filename[len(self.package):]}:{frames[-1].name}" if frames else "torchrl / tensordict"
         self.where[where] += 1
         out = func(*args, **(kwargs or {}))
         writes_nothing = func.is_view or func.name().startswith("aten::empty")  # a view, an allocation
@@ -77,8 +86,8 @@ def main():
 
     from siglona.config import from_dict, to_container
     from siglona.modules import build_policy
-    from siglona.ppo import PPO, PPOConfig
-    from siglona.runner import make_env
+    from siglona.rl.ppo import PPO, PPOConfig
+    from siglona.envs.pipeline import make_env
 
     rows = []
     for task, ov in [("locomotion", ["task=locomotion"]), ("siglona", ["+experiment=siglona", *args.set])]:

@@ -4,7 +4,7 @@ moments, at ``--nworld`` clouds of ``--points`` points.
 
 Rows: the compiled torch step (what ``env.warp_perception=false`` runs; eager on the CPU unless
 ``--compile``), the package's Warp kernels (``siglona.envs.view.reset_view``,
-``siglona.transforms._masked.moment_sums``: ``slices(points)`` threads a cloud, 16 for 1000 points,
+``siglona.transforms.masked.moment_sums``: ``slices(points)`` threads a cloud, 16 for 1000 points,
 what ``env.warp_perception=true`` runs), and the same kernels with ``--threads`` threads a cloud
 (their ``threads`` argument), to see whether fewer atomic adds into a cloud's sums pay: ``CHUNK``
 in ``siglona/transforms/_masked.py`` sets the default (points a thread). Each row
@@ -24,8 +24,8 @@ import torch
 
 from siglona.envs.view import reset_view
 from siglona.transforms import PinholeIntrinsics, compute_sigma_points, visibility_weights
-from siglona.transforms._geometry import rotate_vectors
-from siglona.transforms._masked import moment_sums, moments_from_sums, slices
+from siglona.transforms.geometry import rotate_vectors
+from siglona.transforms.masked import moment_sums, moments_from_sums, slices
 
 K = PinholeIntrinsics()
 

@@ -96,8 +96,9 @@ def main(argv=None):
 
     from siglona.config import from_dict, to_container
     from siglona.modules import build_policy
-    from siglona.ppo import PPO, PPOConfig
-    from siglona.runner import apply_matmul_precision, make_env
+    from siglona.rl.ppo import PPO, PPOConfig
+    from siglona.envs.pipeline import make_env
+    from siglona.runtime import apply_matmul_precision
 
     dev = args.device
     n = args.num_envs or (16384 if torch.device(dev).type == "cuda" else 32)
@@ -181,7 +182,7 @@ def main(argv=None):
     if algo.cudagraph_update:  # the label says whether the graph was captured (known after the rollout)
         regions[-1] = (None, update, 2)
     if algo.cudagraph_rollout:
-        from siglona.graphed import GraphedCollector
+        from siglona.rl.graphed import GraphedCollector
 
         col = graphed["col"] = ppo.make_collector()  # as training collects (algo.compile_policy too)
         assert isinstance(col, GraphedCollector)

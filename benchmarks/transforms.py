@@ -4,7 +4,7 @@ import time, torch
 from tensordict import TensorDict
 from siglona.transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement, SigmaPointNoise,
                                 SigmaPointTransform)
-from siglona.transforms._geometry import symmetric_eig3
+from siglona.transforms.geometry import symmetric_eig3
 dev = "cuda"
 # 1) does torch.linalg.eigh sync on CUDA?
 A = torch.randn(4096, 3, 3, device=dev); A = A @ A.transpose(-1, -2)

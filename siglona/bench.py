@@ -67,9 +67,10 @@ def bench_physics(nworld, device, steps):
 def bench_task(task: str, nworld, device, steps, iterations, rows: set, controller=None, overrides=()):
     from .config import to_container
     from .modules import build_policy
-    from .ppo import PPO, PPOConfig
+    from siglona.rl.ppo import PPO, PPOConfig
     from .config import from_dict
-    from .runner import apply_matmul_precision, make_env
+    from siglona.envs.pipeline import make_env
+    from siglona.runtime import apply_matmul_precision
 
     over = [f"device={device}", f"env.num_envs={nworld}", "logger.backends=[csv]"]
     over += ["task=locomotion"] if task == "loco" else []

@@ -1,6 +1,4 @@
-"""The SigLoMa env and policy of the CUDA graph's replay-equals-eager test, shared with
-``tools/device/graph_diag.py`` so that the diagnosis runs exactly what the test runs: short
-staggered episodes (resets at every step), sync-free partial resets, no torch.compile (eager ops:
+"""The SigLoMa env and policy of the CUDA graph's replay-equals-eager test: short staggered episodes (resets at every step), sync-free partial resets, no torch.compile (eager ops:
 no minutes of compiling), fixed seeds."""
 
 from pathlib import Path
@@ -18,7 +16,7 @@ def graph_test_env(device: str = "cuda", num_envs: int = 64, masked_reset: bool 
     ``env.masked_reset``; ``warp_perception``: ``env.warp_perception``."""
     from siglona.config import to_container
     from siglona.modules import build_policy
-    from siglona.pipeline import make_siglona_env
+    from siglona.envs.pipeline import make_siglona_env
 
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=[

@@ -13,7 +13,7 @@ def siglona_envs(overrides_per_env, num_envs: int, episode_s: float) -> list:
     sync-free partial resets."""
     from hydra import compose, initialize_config_dir
 
-    from siglona.runner import make_env
+    from siglona.envs.pipeline import make_env
 
     envs = []
     for extra in overrides_per_env:

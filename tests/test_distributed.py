@@ -31,7 +31,7 @@ def _ppo(env_n: int, run_dir):
     from test_training import PointMass
 
     from siglona.modules import build_policy
-    from siglona.ppo import PPO, PPOConfig
+    from siglona.rl.ppo import PPO, PPOConfig
 
     torch.manual_seed(0)
     env = PointMass(n=env_n)
@@ -52,7 +52,7 @@ def _worker(rank, world, tmp):
     ppo2, _ = _ppo(8, Path(tmp) / f"x{rank}")  # rebuilt after the change: broadcast happens here
     ppo2._update(_batch(rank))
     torch.save({"actor": ppo2.actor.state_dict(), "critic": ppo2.critic.state_dict()}, f"{tmp}/rank{rank}.pt")
-    from siglona.runner import close_distributed
+    from siglona.rl.trainer import close_distributed
 
     close_distributed()
 

@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from siglona.evaluation import (PAPER_TABLE1, TABLE1_OBJECTS, average_checkpoints, format_table, run_trials,
+from siglona.eval.table1 import (PAPER_TABLE1, TABLE1_OBJECTS, average_checkpoints, format_table, run_trials,
                                 summarize, trial_layout)
 
 
@@ -124,7 +124,7 @@ def test_table_printer_fixture():
 def test_checkpoint_names_resolve(tmp_path, monkeypatch):
     # eval.checkpoints=[default] is the shipped file; a missing one (shipped or given) is one
     # error that names the file and the option.
-    import siglona.evaluation as ev
+    import siglona.eval.table1 as ev
 
     if ev.shipped_policy_path().is_file():
         assert ev.resolve_checkpoint("default") == ev.shipped_policy_path()

@@ -1,10 +1,10 @@
-"""The element-wise small-matrix helpers of ``siglona.transforms._geometry`` against float64 NumPy."""
+"""The element-wise small-matrix helpers of ``siglona.transforms.geometry`` against float64 NumPy."""
 
 import numpy as np
 import pytest
 import torch
 
-from siglona.transforms._geometry import rotate_vectors, small_matmul, transform_points
+from siglona.transforms.geometry import rotate_vectors, small_matmul, transform_points
 
 
 @pytest.mark.parametrize("a_shape,b_shape", [((5, 3, 3), (5, 3, 3)), ((2, 5, 4, 4), (5, 4, 4)),

@@ -1,4 +1,4 @@
-"""GraphedCollector (siglona.graphed): the rollout, the hand-over of state between batches, and
+"""GraphedCollector (siglona.rl.graphed): the rollout, the hand-over of state between batches, and
 the checks that make a CUDA graph of it safe. On the CPU the hand-over runs without a graph and
 must give a plain loop's rollouts bitwise; the replay itself is checked on CUDA."""
 
@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torch import nn
 
-from siglona.graphed import (GraphedCollector, Identity, _get, _StateHandOver, generators, python_state,
+from siglona.rl.graphed import (GraphedCollector, Identity, _get, _StateHandOver, generators, python_state,
                              sync_debug, tensor_state)
 
 from _dummy_env import requires_cuda
@@ -194,7 +194,7 @@ def test_sync_free_resets_merge_without_tensordicts_where():
 def _build(extra=(), with_parts=False):
     from siglona.config import to_container
     from siglona.modules import build_policy
-    from siglona.pipeline import make_siglona_env
+    from siglona.envs.pipeline import make_siglona_env
 
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=[
@@ -347,7 +347,7 @@ def test_graphed_collection_refuses_what_a_graph_cannot_run():
 
 def test_ppo_checks_the_graphed_rollout_options():
     from siglona.modules import build_policy  # noqa: F401 - the env's policy parts come from _build
-    from siglona.ppo import PPO, PPOConfig
+    from siglona.rl.ppo import PPO, PPOConfig
 
     env, actor = _build()
 
@@ -368,7 +368,7 @@ def test_ppo_checks_the_graphed_rollout_options():
 def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
     """PPO.train with the collector that algo.cudagraph_rollout makes (here without a graph, on
     the CPU): GAE, the update and the observation statistics take its batches as TorchRL's."""
-    from siglona.ppo import PPO, PPOConfig
+    from siglona.rl.ppo import PPO, PPOConfig
 
     env, parts = _build(with_parts=True)
     ppo = PPO(env, parts, PPOConfig(steps_per_env=4, max_iterations=3, compile=False), run_dir=tmp_path,

@@ -81,7 +81,7 @@ def _rollout(env, steps, seed=3):
 
 @pytest.mark.parametrize("mode", ["sim50", "kf5hz"])
 def test_sync_free_reset_gives_torchrl_rollouts_without_host_reads(mode):
-    from siglona.pipeline import make_siglona_env
+    from siglona.envs.pipeline import make_siglona_env
 
     # 0.1 s episodes under staggered starts: some world is done at every step, so TorchRL's own
     # path resets at every step too and both draw the same random numbers
@@ -122,7 +122,7 @@ def _reads_of_steps(env, steps):
 
 
 def test_sync_free_reset_without_a_done_world_changes_nothing():
-    from siglona.pipeline import make_siglona_env, sync_free_reset
+    from siglona.envs.pipeline import make_siglona_env, sync_free_reset
 
     env = make_siglona_env(_cfg(["task.base=ideal", "env.sync_free_reset=true", "task.stagger_start=false"]), "cpu")
     td = env.reset()
@@ -143,8 +143,8 @@ def test_collector_batch_of_the_sync_free_env_reads_nothing(experiment):
     PPO update: TorchRL's default ``pad`` backend reads at every sequence; ``scan`` never."""
     from siglona.config import from_dict, to_container
     from siglona.modules import build_policy
-    from siglona.pipeline import make_siglona_env
-    from siglona.ppo import PPO, PPOConfig
+    from siglona.envs.pipeline import make_siglona_env
+    from siglona.rl.ppo import PPO, PPOConfig
 
     cfg = _cfg([f"+experiment={experiment}", "task.base=ideal", "env.sync_free_reset=true", "task.episode_s=0.1",
                 "algo.steps_per_env=4", "algo.epochs=1", "algo.num_minibatches=2"])
@@ -179,7 +179,7 @@ def test_collector_batch_of_the_sync_free_env_reads_nothing(experiment):
 
 @pytest.mark.needs_go2
 def test_go2_and_locomotion_step_paths_read_nothing():
-    from siglona.runner import make_env
+    from siglona.envs.pipeline import make_env
 
     for task in ("siglona", "locomotion"):
         env = make_env(_cfg([f"task={task}", "env.num_envs=4", "env.sync_free_reset=true"], task == "siglona"), "cpu")

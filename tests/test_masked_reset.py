@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from _dummy_env import no_host_sync, requires_cuda
 from siglona.transforms import PinholeIntrinsics, SigmaPointTransform, compute_sigma_points, visibility_weights
-from siglona.transforms._masked import masked_moments
+from siglona.transforms.masked import masked_moments
 from test_sigma_points import ellipsoid_clouds, np_sigma
 
 K = PinholeIntrinsics()
@@ -49,7 +49,7 @@ def test_masked_moments_give_the_sigma_points_of_the_rows_of_the_mask():
 
 def test_kernels_threads_argument_bad_value():
     from siglona.envs.view import reset_view
-    from siglona.transforms._masked import moment_sums
+    from siglona.transforms.masked import moment_sums
 
     pts = torch.zeros(2, 10, 3)
     with pytest.raises(ValueError, match=r"threads must be a positive int \(threads a cloud\), got 0"):

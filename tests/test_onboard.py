@@ -9,7 +9,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from siglona.envs.robot import RobotConfig, cam_rotation_base_cv
-from siglona.onboard import OnboardRunner, backproject, sigma_points_from_depth
+from siglona.deploy.onboard import OnboardRunner, backproject, sigma_points_from_depth
 from siglona.transforms import PinholeIntrinsics, compute_sigma_points, weighted_sigma_points
 
 K = PinholeIntrinsics()
@@ -58,8 +58,8 @@ def test_backprojection_of_a_known_box():
 
 @pytest.mark.needs_go2
 def test_rendered_mask_sigma_points_match_the_simulated_ones_with_weights():
-    from siglona.objects import make_object
-    from siglona.render import EgoSceneRenderer, gl_available
+    from siglona.envs.objects import make_object
+    from siglona.eval.render import EgoSceneRenderer, gl_available
 
     ok, why = gl_available()
     if not ok:
@@ -105,10 +105,10 @@ def _siglona_cfg(extra=()):
 
 def test_exported_actor_matches_eager_torchscript_and_onnx(tmp_path):
     from siglona.config import to_container
-    from siglona.evaluation import policy_specs
-    from siglona.export import export
+    from siglona.eval.table1 import policy_specs
+    from siglona.deploy.export import export
     from siglona.modules import build_policy
-    from siglona.ppo import save_checkpoint
+    from siglona.checkpoint import save_checkpoint
 
     cfg = to_container(_siglona_cfg())
     obs, act = policy_specs(cfg)
@@ -149,7 +149,7 @@ def test_runner_reproduces_the_transformed_env_actions():
 
     from siglona.config import to_container
     from siglona.modules import build_policy, export_actor
-    from siglona.pipeline import make_siglona_env
+    from siglona.envs.pipeline import make_siglona_env
 
     cfg = _siglona_cfg(["perception.measurement.random_phase=false", "task.stagger_start=false"])  # one whole episode
     env = make_siglona_env(cfg, "cpu")

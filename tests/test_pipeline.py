@@ -7,7 +7,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from torchrl.envs.utils import check_env_specs
 
-from siglona.pipeline import make_siglona_env
+from siglona.envs.pipeline import make_siglona_env
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -229,7 +229,7 @@ def test_reset_merge_equals_tensordicts_where():
 def test_sigma_compile_default_follows_the_device():
     # perception.sigma.compile null (the default): compiled Sigma Points for a CUDA env only.
     from siglona.envs.robot import RobotConfig
-    from siglona.pipeline import PerceptionConfig, SigmaConfig, perception_transforms
+    from siglona.envs.pipeline import PerceptionConfig, SigmaConfig, perception_transforms
     from siglona.transforms import SigmaPointTransform
 
     cam = RobotConfig().camera
@@ -242,7 +242,7 @@ def test_sigma_compile_default_follows_the_device():
     with pytest.raises(ValueError, match="perception.sigma.compile"):
         SigmaConfig(compile="on")
     # perception.noise.compile / blind_spot.compile: opt-in on any device
-    from siglona.pipeline import BlindSpotConfig, NoiseConfig
+    from siglona.envs.pipeline import BlindSpotConfig, NoiseConfig
     from siglona.transforms import BlindSpotDrift, SigmaPointNoise
 
     for on in (False, True):

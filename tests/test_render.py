@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from siglona.envs.robot import RobotConfig, cam_rotation_base_cv
-from siglona.render import RolloutRenderer, draw_points, gl_available
+from siglona.eval.render import RolloutRenderer, draw_points, gl_available
 
 pytestmark = pytest.mark.needs_go2
 

@@ -1,9 +1,7 @@
-"""The tools: tools/device/pack.py (checkpoints into tars under the returned-file limit),
-tools/failure_modes.py (how table 1's trials end), benchmarks/op_counts.py's counter and the
+"""The tools: siglona.eval.failure_modes (how table 1's trials end), benchmarks/op_counts.py's counter and the
 kernels of benchmarks/perception_kernels.py at other thread counts."""
 
 import importlib.util
-import tarfile
 from pathlib import Path
 
 import pytest
@@ -16,10 +14,6 @@ def _load(name, path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-def _pack():
-    return _load("pack", ROOT / "tools" / "device" / "pack.py")
 
 
 @pytest.mark.parametrize("threads", [8, 64])
@@ -60,38 +54,10 @@ def test_op_counter_counts_ops_and_the_bytes_they_write():
     assert values.tolist() == [2.0 * 3] * 2 and idx.tolist() == [0, 0]
 
 
-def test_pack_keeps_whole_files_under_the_limit(tmp_path):
-    src, out = tmp_path / "src", tmp_path / "out"
-    src.mkdir(), out.mkdir()
-    sizes = {"a.pt": 7, "b.pt": 7, "c.pt": 7, "d.pt": 2, "e.pt": 20}  # KiB; e alone exceeds 15
-    for name, kib in sizes.items():
-        (src / name).write_bytes(bytes([len(name)]) * (kib * 1024))
-    (src / "notes.txt").write_text("not a checkpoint")
-    assert _pack().main([str(src), str(out), "full", "--max-mib", str(15 / 1024)]) == 0
-    tars = sorted(out.glob("full_*.tar"))
-    # greedy in name order: a+b (14), c+d (9), e alone (over the limit on its own)
-    assert [t.name for t in tars] == ["full_a.tar", "full_b.tar", "full_c.tar"]
-    members = {}
-    for t in tars:
-        with tarfile.open(t) as tar:
-            names = tar.getnames()
-            members[t.name] = names
-            tar.extractall(tmp_path / "back", filter="data")
-    assert members == {"full_a.tar": ["a.pt", "b.pt"], "full_b.tar": ["c.pt", "d.pt"], "full_c.tar": ["e.pt"]}
-    for name in sizes:
-        assert (tmp_path / "back" / name).read_bytes() == (src / name).read_bytes()
-
-
-def test_pack_of_an_empty_folder_writes_nothing(tmp_path):
-    assert _pack().main([str(tmp_path), str(tmp_path), "checkpoints"]) == 0
-    assert not list(tmp_path.glob("*.tar"))
-
-
 def _failure_modes():
-    spec = importlib.util.spec_from_file_location("failure_modes", ROOT / "tools" / "failure_modes.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    import siglona.eval.failure_modes as fm
+
+    return fm
 
 
 def test_failure_outcomes_on_constructed_ends():
@@ -122,12 +88,12 @@ def test_failure_outcomes_on_constructed_ends():
 @pytest.mark.needs_go2
 def test_failure_outcomes_agree_with_table1_trials():
     # the shipped policy on this CPU, 2 objects x 6 trials, the same seed: the worlds that
-    # tools/failure_modes.py counts as successes are those evaluate.py's run_trials counts
+    # siglona.eval.failure_modes counts as successes are those evaluate.py's run_trials counts
     import torch
     from hydra import compose, initialize_config_dir
 
     from siglona.config import from_dict
-    from siglona.evaluation import EvalConfig, resolve_checkpoint, run_trials, trial_env, trial_layout
+    from siglona.eval.table1 import EvalConfig, resolve_checkpoint, run_trials, trial_env, trial_layout
 
     fm = _failure_modes()
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):

@@ -13,7 +13,8 @@ from torchrl.envs import EnvBase
 
 from siglona.config import ConfigError, from_dict
 from siglona.modules import build_policy
-from siglona.ppo import PPO, PPOConfig, load_checkpoint
+from siglona.checkpoint import load_checkpoint
+from siglona.rl.ppo import PPO, PPOConfig
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -82,7 +83,7 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
     ppo2.load_state_dict(state)
     ppo2.train()
     assert load_checkpoint(tmp_path / "b" / "checkpoint.pt")["iteration"] == 27
-    # a stripped checkpoint (no optimiser, as tools/ship_policy.py writes) resumes with a warning
+    # a stripped checkpoint (no optimiser, as siglona.deploy.ship writes) resumes with a warning
     stripped = {k: v for k, v in state.items() if k != "optimizer"}
     ppo3 = PPO(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
                PPOConfig(**{**cfg.__dict__, "max_iterations": 26}), run_dir=tmp_path / "c", progress=False)
@@ -136,7 +137,7 @@ def test_config_errors_name_the_key():
 
 @pytest.fixture(scope="module")
 def controller_run(tmp_path_factory):
-    from siglona.runner import train
+    from siglona.rl.trainer import train
 
     import os
 
@@ -169,7 +170,7 @@ def test_locomotion_run_writes_checkpoint_and_controller(controller_run):
 @pytest.mark.needs_go2
 @pytest.mark.parametrize("experiment", ["siglona", "enc_gru"])
 def test_siglona_pipeline_trains_end_to_end(controller_run, tmp_path, experiment):
-    from siglona.runner import train
+    from siglona.rl.trainer import train
 
     cfg = _cfg([f"+experiment={experiment}", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
                 "algo.max_iterations=1", "logger.backends=[csv]", f"task.controller={controller_run / 'controller.pt'}",
@@ -255,7 +256,7 @@ def test_wandb_and_csv_loggers_offline(tmp_path, monkeypatch):
     pytest.importorskip("wandb")
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
-    from siglona.loggers import LoggerConfig, MultiLogger
+    from siglona.rl.loggers import LoggerConfig, MultiLogger
 
     lg = MultiLogger(LoggerConfig(backends=["csv", "wandb"]), "t", tmp_path, config={"a": 1})
     lg.log_scalar("loss", 1.5, step=3)
@@ -279,8 +280,8 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
     # and names eval.controller; with it, table 1's bookkeeping runs end to end.
     import shutil
 
-    from siglona.evaluation import evaluate
-    from siglona.runner import train
+    from siglona.eval.table1 import evaluate
+    from siglona.rl.trainer import train
 
     moved = tmp_path / "ctrl" / "controller.pt"
     moved.parent.mkdir()
@@ -323,14 +324,14 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
 def test_shipped_policy_evaluates_out_of_the_box(tmp_path, monkeypatch):
     # `python evaluate.py` with no checkpoint: the shipped GPU-trained SigLoMa policy (with the
     # shipped controller it names) loads with weights_only and runs table 1's trials on this CPU.
-    from siglona.evaluation import evaluate, shipped_policy_path
+    from siglona.eval.table1 import evaluate, shipped_policy_path
 
     state = torch.load(shipped_policy_path(), weights_only=True)
     assert "optimizer" not in state and state["frames"] > 1e7 and state["meta"]["note"]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         ecfg = compose("evaluate", overrides=["device=cpu", "eval.runs=1", "eval.trials=2", "eval.objects=[sphere]",
                                               "eval.wandb_table=false", "logger.backends=[csv]"])
-    import siglona.pipeline as pipeline
+    import siglona.envs.pipeline as pipeline
 
     built = []
     make = pipeline.make_siglona_env
@@ -343,7 +344,7 @@ def test_shipped_policy_evaluates_out_of_the_box(tmp_path, monkeypatch):
 
 
 def test_commit_override(monkeypatch):
-    from siglona.runner import git_commit
+    from siglona.runtime import git_commit
 
     monkeypatch.delenv("SIGLONA_COMMIT", raising=False)
     here = git_commit()
@@ -542,7 +543,7 @@ def test_gae_recursion_matches_a_float64_reference():
     (terminated: no bootstrap) and time-outs (done, not terminated: bootstrap) inside the rows."""
     import numpy as np
 
-    from siglona.ppo import gae_recursion
+    from siglona.rl.ppo import gae_recursion
 
     rng = np.random.default_rng(0)
     n, t, gamma, lmbda = 6, 9, 0.97, 0.9

@@ -1,4 +1,4 @@
-"""algo.cudagraph_update (siglona.update_graph): the update's steps with the minibatch order drawn on
+"""algo.cudagraph_update (siglona.rl.update_graph): the update's steps with the minibatch order drawn on
 the device and the learning rate as a tensor. On the CPU they run without a graph and must give
 the replay buffer's update for the same minibatches; the replay itself is checked on CUDA."""
 
@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from siglona.modules import build_policy
-from siglona.ppo import PPO, PPOConfig, load_checkpoint, save_checkpoint
-from siglona.update_graph import UpdateGraph, permutations
+from siglona.checkpoint import load_checkpoint, save_checkpoint
+from siglona.rl.ppo import PPO, PPOConfig
+from siglona.rl.update_graph import UpdateGraph, permutations
 
 from _dummy_env import requires_cuda
 from test_training import FLAT_POLICY, PointMass
@@ -76,7 +77,7 @@ def test_steps_with_the_buffers_minibatches_give_the_buffers_update(monkeypatch,
         logs_a = a._update(batch.clone())
         perms = torch.cat(drawn).reshape(BASE["epochs"], -1)  # 2 minibatches of 128 = the batch, per epoch
         assert torch.equal(perms.sort(dim=1).values, torch.arange(256).expand_as(perms))
-        monkeypatch.setattr("siglona.update_graph.permutations", lambda e, n, d, p=perms: p)
+        monkeypatch.setattr("siglona.rl.update_graph.permutations", lambda e, n, d, p=perms: p)
         logs_b = b._update(batch.clone())
         assert torch.equal(b.update_graph.last_permutations, perms)
         for k in ("loss_objective", "loss_critic", "kl_approx", "grad_norm"):
@@ -211,7 +212,7 @@ def test_update_replays_equal_the_eager_steps(tmp_path, amp):  # pragma: no cove
         logs_g = graphed._update(batch.clone())
         perms = graphed.update_graph.last_permutations.clone()
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr("siglona.update_graph.permutations", lambda e, n, d, p=perms: p)
+            mp.setattr("siglona.rl.update_graph.permutations", lambda e, n, d, p=perms: p)
             logs_e = eager._update(batch.clone())
         for k in ("loss_objective", "loss_critic", "grad_norm"):
             torch.testing.assert_close(logs_g[k], logs_e[k], rtol=1e-4, atol=1e-5, msg=f"update {it}: {k}")

@@ -99,7 +99,7 @@ class SyncFreeReset:
     def _merge_reset(self, tensordict, tensordict_reset, reset):
         # tensordict's where pads a key that only one side has with a scalar made on the host: a
         # host-to-device copy that waits for the GPU (and that a CUDA graph capture cannot hold,
-        # siglona.graphed). The sync-free path merges through ResetMerge, eager unless compiled.
+        # siglona.rl.graphed). The sync-free path merges through ResetMerge, eager unless compiled.
         compiled = bool(self.compile_reset_merge)
         if not compiled and not self._sync_free():
             return tensordict.where(~reset, other=tensordict_reset, out=tensordict, pad=0, update_batch_size=True)

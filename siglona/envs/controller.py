@@ -53,7 +53,7 @@ def save_controller(path, parts, cfg, commit: str, iteration: int, frames: int):
         "frames": int(frames),
         "command": "python train.py task=locomotion",
     }
-    from ..ppo import save_checkpoint
+    from siglona.checkpoint import save_checkpoint
 
     save_checkpoint(path, state)
 

@@ -18,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from ..config import TORCH_COMPILE_MODES, CompiledOrEager
-from ..transforms._geometry import PinholeIntrinsics, rotate_vectors, small_matmul
+from siglona.transforms.geometry import PinholeIntrinsics, rotate_vectors, small_matmul
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
 from .batched import BatchedEnv

@@ -1,6 +1,6 @@
 """The objects of an experiment as device tensors: surface clouds, extents, containers.
 
-Built once from :mod:`siglona.objects` (procedural shapes at the facts-sheet dimensions, the
+Built once from :mod:`siglona.envs.objects` (procedural shapes at the facts-sheet dimensions, the
 scanned items of paper table 1, or any mesh file), then indexed per environment.
 """
 
@@ -16,7 +16,7 @@ from .task import task_type as _task_type
 
 @dataclass
 class ObjectSetConfig:
-    # registry names (siglona.objects.object_names()) and/or paths of mesh files
+    # registry names (siglona.envs.objects.object_names()) and/or paths of mesh files
     names: list = field(default_factory=lambda: ["cuboid", "sphere", "cylinder", "box", "basket"])
     variants: int = 32          # random draws of each procedural shape
     num_points: int = 1000
@@ -34,7 +34,7 @@ class ObjectSetConfig:
 def _build_geometries(cfg: ObjectSetConfig):
     from pathlib import Path
 
-    from .. import objects as O
+    from siglona.envs import objects as O
 
     rng = np.random.default_rng(cfg.seed)
     out = []

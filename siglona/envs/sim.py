@@ -262,7 +262,7 @@ class WarpSim:
     def _run(self, name: str):
         with self._stream():
             graph = self._graphs.get(name)
-            # inside a capture of torch's (``siglona.graphed``) the kernels themselves are
+            # inside a capture of torch's (``siglona.rl.graphed``) the kernels themselves are
             # recorded: a graph cannot be launched into a capturing stream
             if graph is not None and not self._external:
                 # on torch's current stream by name, not through Warp's notion of the current one

@@ -17,8 +17,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from ..transforms._geometry import PinholeIntrinsics
-from ..transforms._masked import thread_count, uint8_mask, visible_weight
+from siglona.transforms.geometry import PinholeIntrinsics
+from siglona.transforms.masked import thread_count, uint8_mask, visible_weight
 from ..warp_launch import launch
 
 __all__ = ["reset_view"]
@@ -67,7 +67,7 @@ def reset_view(mask: torch.Tensor, rot: torch.Tensor, shift: torch.Tensor, obj: 
     :func:`siglona.transforms.visibility_weights` (back face, depth above ``near``, inside the
     image). Rows outside the mask are left unwritten (``torch.empty``; their count is 0): what a
     partial reset returns there is not kept. ``threads``: threads a world (default
-    :func:`siglona.transforms._masked.slices`, ``CHUNK`` points each)."""
+    :func:`siglona.transforms.masked.slices`, ``CHUNK`` points each)."""
     n, p = obj.shape[0], bank_points.shape[1]
     dev = bank_points.device
     points = torch.empty(n, p, 3, device=dev, dtype=torch.float32)

@@ -10,7 +10,7 @@ and evaluation with the deployment timing::
     SigmaPointTransform -> LowRateMeasurement -> KFUpsample -> HistoryStack
 """
 
-from siglona.transforms._geometry import PinholeIntrinsics, relative_pose, symmetric_eig3
+from siglona.transforms.geometry import PinholeIntrinsics, relative_pose, symmetric_eig3
 from siglona.transforms.blind_spot import BlindSpotDrift
 from siglona.transforms.history import HistoryStack
 from siglona.transforms.kalman import KFUpsample

@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
-from siglona.transforms._geometry import lazy_generator, reset_mask
+from siglona.transforms.geometry import lazy_generator, reset_mask
 
 
 def ring_get(buf: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite
 
-from siglona.transforms._geometry import relative_pose, transform_points
+from siglona.transforms.geometry import relative_pose, transform_points
 from siglona.transforms._stateful import PerceptionTransform
 
 __all__ = ["BlindSpotDrift", "blind_spot_reset", "blind_spot_step"]

@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 
-from siglona.transforms._geometry import as_intrinsics, relative_pose
+from siglona.transforms.geometry import as_intrinsics, relative_pose
 from siglona.transforms._stateful import PerceptionTransform, ring_get, ring_put
 
 __all__ = ["KFUpsample", "kf_transition", "kf_predict", "kf_update", "inverse_3x3"]
@@ -168,7 +168,7 @@ class KFUpsample(PerceptionTransform):
         self.p0_pos, self.p0_vel = float(p0_pos), float(p0_vel)
         self.min_depth = float(min_depth)
         # 0-d long on the state's device: the ring slot of the current step (a Python int would be
-        # frozen in a CUDA graph of the step, see siglona.graphed)
+        # frozen in a CUDA graph of the step, see siglona.rl.graphed)
         self._head: torch.Tensor | None = None
         self.X = self.P = self.A_buf = self.t_buf = None  # ring buffers, leading dim max_delay + 1
         self.initialised = self.since_reset = self.prev_T = None

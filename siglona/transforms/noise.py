@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 
-from siglona.transforms._geometry import axis_angle_to_matrix
+from siglona.transforms.geometry import axis_angle_to_matrix
 from siglona.transforms._stateful import PerceptionTransform, ring_get, ring_put
 
 __all__ = ["LowRateMeasurement", "SigmaPointNoise", "sigma_noise_reset", "sigma_noise_step"]

@@ -9,8 +9,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 
-from siglona.transforms._geometry import as_intrinsics, PinholeIntrinsics, project_points, symmetric_eig3
-from siglona.transforms._masked import moment_sums, moments_from_sums
+from siglona.transforms.geometry import as_intrinsics, PinholeIntrinsics, project_points, symmetric_eig3
+from siglona.transforms.masked import moment_sums, moments_from_sums
 from siglona.transforms._stateful import PerceptionTransform
 
 __all__ = ["SigmaPointTransform", "compute_sigma_points", "sigma_points_from_moments", "sigma_points_uvd",
@@ -45,7 +45,7 @@ def compute_sigma_points(
     ``w_i = max(0, -n . p / |p|^3)`` on visible points, 0 elsewhere (normalised to sum 1
     for the moments). Weighted centroid ``mu`` and covariance ``Sigma`` (centred), eigen-pairs
     ``(lambda_k, e_k)`` with ``lambda_1 >= lambda_2 >= lambda_3`` (see
-    :func:`~siglona.transforms._geometry.symmetric_eig3` for the sign convention: the
+    :func:`~siglona.transforms.geometry.symmetric_eig3` for the sign convention: the
     largest-magnitude component of each ``e_k`` is positive).
 
     Returns:
@@ -122,7 +122,7 @@ def sigma_points_from_moments(mu: torch.Tensor, cov: torch.Tensor, count: torch.
 def sigma_points_from_sums(count, total, origin, first, second, alpha, min_visible: int = 10,
                            min_spread: float = 1e-9):
     """:func:`sigma_points_from_moments` of the sums of
-    :func:`siglona.transforms._masked.moment_sums`."""
+    :func:`siglona.transforms.masked.moment_sums`."""
     count, mu, cov = moments_from_sums(count, total, origin, first, second)
     return sigma_points_from_moments(mu, cov, count, alpha, min_visible, min_spread)
 
@@ -165,7 +165,7 @@ class SigmaPointTransform(PerceptionTransform):
             call compiles (seconds); a new batch or cloud size compiles again.
         masked_reset: a partial reset computes the visible-weighted moments of the reset rows
             only, in one Warp kernel whose threads of the other rows return at once
-            (``siglona.transforms._masked.moment_sums``; one flat batch dimension, float32), for
+            (``siglona.transforms.masked.moment_sums``; one flat batch dimension, float32), for
             resets that run every step over every row (a sync-free reset). The same Sigma Points
             up to the rounding of another summation; rows outside the mask, which a partial
             reset does not keep, get those of an empty cloud. Default off.

@@ -16,8 +16,8 @@ import torch
 
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
-from .config import from_dict, to_container
-from .envs.batched import SyncFreeReset
+from siglona.config import ConfigError, from_dict, to_container
+from siglona.envs.batched import SyncFreeReset
 
 
 @dataclass
@@ -89,7 +89,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
     an env on ``device`` (which decides ``sigma.compile: null``); ``masked_reset``: the Sigma
     Points' partial reset of the reset rows only (``env.masked_reset``); ``warp_step``: their
     step's moments in one Warp kernel (``env.warp_perception``)."""
-    from .transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
+    from siglona.transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
                              PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
 
     compile_sigma = pcfg.sigma.compile
@@ -133,7 +133,7 @@ def _held_measurement_as_sigma():
 def make_siglona_env(cfg, device: str, controller=None):
     """LocoManipEnv (from ``cfg.task``, ``cfg.robot``, ``cfg.env``) under the perception chain of
     ``cfg.perception``."""
-    from .envs.loco_manip import LocoManipConfig, LocoManipEnv
+    from siglona.envs.loco_manip import LocoManipConfig, LocoManipEnv
 
     task = dict(to_container(cfg.task))
     task.pop("name", None)
@@ -163,3 +163,25 @@ def sync_free_reset(cfg) -> bool:
     if value not in (True, False):
         raise ValueError(f"env.sync_free_reset must be true or false, got {value!r}")
     return bool(value)
+
+
+def make_env(cfg, device: str):
+    """The (transformed) TorchRL env that ``cfg.task`` names."""
+    task = dict(to_container(cfg.task))
+    name = task.pop("name")
+    common = {
+        "num_envs": int(cfg.env.num_envs),
+        "device": device,
+        "robot": to_container(cfg.robot),
+        "sim": to_container(cfg.env.sim),
+    }
+    if name == "locomotion":
+        from siglona.envs.locomotion import LocomotionConfig, LocomotionEnv
+        
+        lcfg = from_dict(LocomotionConfig, {**task, **common}, "task")
+        env = LocomotionEnv(lcfg, seed=int(cfg.seed))
+        env.sync_free_reset = sync_free_reset(cfg)
+        return env
+    if name == "siglona":
+        return make_siglona_env(cfg, device)
+    raise ConfigError(f"task.name={name!r} is unknown; choose locomotion or siglona")

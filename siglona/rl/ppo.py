@@ -7,7 +7,6 @@ the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``).
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -22,7 +21,8 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from .config import TORCH_COMPILE_MODES, CompiledOrEager
+from siglona.checkpoint import save_checkpoint
+from siglona.config import TORCH_COMPILE_MODES, CompiledOrEager
 
 
 @dataclass
@@ -68,11 +68,11 @@ class PPOConfig:
     compile_policy: bool = False
     cudagraph_policy: bool = False
     # the whole batch (steps_per_env x [policy, env step, partial reset], physics included) captured
-    # once as one CUDA graph and replayed (siglona.graphed.GraphedCollector); needs CUDA and
+    # once as one CUDA graph and replayed (siglona.rl.graphed.GraphedCollector); needs CUDA and
     # env.sync_free_reset=true; the first two batches run eagerly
     cudagraph_rollout: bool = False
     # the update (GAE and every epoch and minibatch) captured once as one CUDA graph and replayed
-    # (siglona.update_graph.UpdateGraph): minibatch order drawn on the GPU, the learning rate a GPU
+    # (siglona.rl.update_graph.UpdateGraph): minibatch order drawn on the GPU, the learning rate a GPU
     # tensor; needs CUDA and the compiled loss (torch.compile's default mode then); the first two
     # updates run eagerly
     cudagraph_update: bool = False
@@ -102,22 +102,6 @@ class PPOConfig:
             raise ValueError(f"algo.amp must be null or bf16, got {self.amp!r}")
         if self.loss_critic_type not in ("l1", "l2", "smooth_l1"):
             raise ValueError(f"algo.loss_critic_type must be l1, l2 or smooth_l1, got {self.loss_critic_type!r}")
-
-
-def save_checkpoint(path: str | Path, state: dict):
-    """Write ``state`` atomically: to a temporary file beside ``path``, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path, map_location=None) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    return torch.load(path, map_location=map_location, weights_only=True)
 
 
 def gae_recursion(gamma: float, lmbda: float, value: torch.Tensor, next_value: torch.Tensor,
@@ -229,7 +213,7 @@ class PPO:
                                  "algo.cudagraph_policy false")
             if self.recurrent:
                 raise ValueError("algo.cudagraph_rollout does not support recurrent (gru) policies yet")
-            from .graphed import check_graphable
+            from siglona.rl.graphed import check_graphable
 
             check_graphable(env)
         if cfg.cudagraph_policy and torch.device(self.device).type != "cuda":
@@ -250,7 +234,7 @@ class PPO:
         self.meta: dict = {}  # strings saved with every checkpoint (resolved config, commit)
         self.update_graph = None
         if cfg.cudagraph_update:
-            from .update_graph import UpdateGraph
+            from siglona.rl.update_graph import UpdateGraph
 
             self.update_graph = UpdateGraph(self)
         if self.world_size > 1:
@@ -300,7 +284,7 @@ class PPO:
         self.critic.load_state_dict(state["critic"])
         if "optimizer" in state:
             self.optim.load_state_dict(state["optimizer"])
-        else:  # a stripped checkpoint (tools/ship_policy.py): the optimiser starts afresh
+        else:  # a stripped checkpoint (siglona.deploy.ship): the optimiser starts afresh
             warnings.warn("the checkpoint holds no optimiser state (a shipped policy?): Adam's moments "
                           "start from zero", stacklevel=2)
         self.iteration = int(state["iteration"])
@@ -503,10 +487,10 @@ class PPO:
     def make_collector(self):
         """The torchrl ``Collector`` of :meth:`train`: one batch of ``steps_per_env`` steps of every
         env per iteration, actions sampled, the policy compiled / CUDA-graphed as configured; with
-        ``algo.cudagraph_rollout`` a :class:`siglona.graphed.GraphedCollector` instead."""
+        ``algo.cudagraph_rollout`` a :class:`siglona.rl.graphed.GraphedCollector` instead."""
         cfg = self.cfg
         if cfg.cudagraph_rollout:
-            from .graphed import GraphedCollector
+            from siglona.rl.graphed import GraphedCollector
 
             policy = self.rollout_policy
             if cfg.compile_policy:

@@ -58,7 +58,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from .hostsync import where
+from siglona.hostsync import where
 
 __all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "Identity", "generators",
            "sync_debug", "warn_fallback"]
@@ -374,12 +374,12 @@ class GraphedCollector:
 
     def sims(self) -> list:
         """The distinct ``WarpSim`` objects reachable from the env and the policy."""
-        from .envs.sim import WarpSim
+        from siglona.envs.sim import WarpSim
 
         return list({id(o): o for _, _, o, _ in _objects(self._roots, WarpSim)}.values())
 
     def _capture(self):
-        from .envs.sim import WarpSim
+        from siglona.envs.sim import WarpSim
 
         sims = self.sims()
         gens = generators(self._roots, "cuda")
@@ -425,7 +425,7 @@ class GraphedCollector:
         Warp's record of the stream) and any kernel that only the plain solver loop launches is
         set up here, not inside the capture; an op that waits for the GPU (which would break the
         capture) is found here: returns the batch and where such ops were."""
-        from .envs.sim import WarpSim
+        from siglona.envs.sim import WarpSim
 
         side, current = self._side_stream(), torch.cuda.current_stream(self.device)
         side.wait_stream(current)

@@ -1,6 +1,6 @@
 """The PPO update replayed as one CUDA graph: ``UpdateGraph`` (``algo.cudagraph_update``).
 
-With the collection graphed (:mod:`siglona.graphed`), the update became most of a SigLoMa
+With the collection graphed (:mod:`siglona.rl.graphed`), the update became most of a SigLoMa
 iteration on a GPU, and it waits on the host: in the thirty-eighth session's profile (H200,
 8192 worlds) one update of 5 epochs x 4 minibatches took 206.7 ms of wall-clock time for 80.6 ms
 of kernels (39 % busy). Every minibatch is a sample from the replay buffer, the compiled loss and
@@ -12,13 +12,13 @@ once (GAE included) and from then on runs each update as one replay:
   permutation on the GPU inside the graph (:func:`permutations`: a sort of float64 uniform draws,
   which ties with a negligible chance) and the minibatches are its consecutive slices, the rest
   of the batch dropped as the replay buffer's ``drop_last`` does. The steps themselves are PPO's
-  own (:meth:`siglona.ppo.PPO._sgd_step`); given the minibatch indices that the replay buffer
+  own (:meth:`siglona.rl.ppo.PPO._sgd_step`); given the minibatch indices that the replay buffer
   drew, the graph's update gives the buffer's to the round-off of the rate tensor
   (``tests/test_update_graph.py``).
 * **Learning rate on the GPU.** Adam's learning rate is a one-element CUDA tensor (fused Adam
   reads it on the device), and the KL-adaptive rule (``algo.kl_adaptive``) changes it there with
   ``torch.where``: the eager update reads the KL on the host once per minibatch instead.
-* **GAE inside.** The graph starts from the batch: GAE (:meth:`siglona.ppo.PPO._advantages`,
+* **GAE inside.** The graph starts from the batch: GAE (:meth:`siglona.rl.ppo.PPO._advantages`,
   free of host reads) runs in it too, on a static copy of the keys that GAE and the minibatches
   read (:meth:`UpdateGraph.input_keys`), into which each batch is copied first. The observation
   statistics' update stays eager, after the replay.
@@ -42,7 +42,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from .graphed import _release_generators, sync_debug, warn_fallback
+from siglona.rl.graphed import _release_generators, sync_debug, warn_fallback
 
 __all__ = ["UpdateGraph", "permutations"]
 
@@ -57,7 +57,7 @@ class UpdateGraph:
     """One PPO update (GAE, then epochs x minibatches) as one CUDA graph (module docstring).
 
     Args:
-        ppo: the :class:`siglona.ppo.PPO` whose steps it runs; its optimiser must hold its learning
+        ppo: the :class:`siglona.rl.ppo.PPO` whose steps it runs; its optimiser must hold its learning
             rate as a tensor (``PPO`` does so with ``algo.cudagraph_update``).
         graph: False runs every update eagerly with the same steps (the CPU, and the fallback).
         warmup: eager updates before the capture (>= 2: the first compiles the loss and creates

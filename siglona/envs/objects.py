@@ -34,7 +34,7 @@ Scanned objects of paper table 1 come from ``<objects_dir>/<folder>/visual.ply``
 
 Examples:
     >>> import numpy as np
-    >>> from siglona.objects import make_object, sample_cuboid
+    >>> from siglona.envs.objects import make_object, sample_cuboid
     >>> cub = sample_cuboid(np.random.default_rng(0))
     >>> cub.points.shape, cub.longest_axis
     ((1000, 3), 1)

@@ -1,5 +1,5 @@
 """Command-tracking benchmark of a low-level controller:
-``python -m siglona.tracking [--controller PATH] [--episodes 1000] [--device cuda]``.
+``python -m siglona.eval.tracking [--controller PATH] [--episodes 1000] [--device cuda]``.
 
 Each episode holds one random command [v_x, v_y, w_z, pitch] (zero with probability
 ``zero_prob``) for ``--seconds`` seconds on the batched MuJoCo Warp Go2 (randomised physics and
@@ -21,10 +21,10 @@ import mujoco
 import numpy as np
 import torch
 
-from .envs.controller import load_controller
-from .envs.go2 import ProprioConfig
-from .envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
-from .envs.robot import RobotConfig, build_go2_model
+from siglona.envs.controller import load_controller
+from siglona.envs.go2 import ProprioConfig
+from siglona.envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
+from siglona.envs.robot import RobotConfig, build_go2_model
 
 
 def _summary(err_sq: np.ndarray, falls: np.ndarray) -> dict:
@@ -37,8 +37,8 @@ def _summary(err_sq: np.ndarray, falls: np.ndarray) -> dict:
 def warp_tracking(controller, episodes: int, seconds: float, settle: float, device: str, seed: int = 0,
                   zero_prob: float = 0.1):
     """Tracking errors on MuJoCo Warp, one episode per world."""
-    from .envs.rotations import euler_zyx
-    from .envs.task import wrap
+    from siglona.envs.rotations import euler_zyx
+    from siglona.envs.task import wrap
 
     cfg = LocomotionConfig(num_envs=episodes, device=device, episode_s=seconds + 1.0, push_interval_s=1e9,
                            commands=CommandConfig(resample_s=(1e6, 1e6), zero_prob=zero_prob),

@@ -1,6 +1,6 @@
 """Why table 1's trials fail: each world's first episode, split by how it ended.
 
-    python tools/failure_modes.py [--checkpoint PATH] [--trials 100] [--json out.json] [OVERRIDE ...]
+    python -m siglona.eval.failure_modes [--checkpoint PATH] [--trials 100] [--json out.json] [OVERRIDE ...]
 
 One run of ``--trials`` trials per object in the evaluation env of ``evaluate.py`` (same config,
 same overrides, e.g. ``device=cpu perception=kf5hz eval.objects=[apple,sugar]``). Outcomes:
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OUTCOMES = ("success", "fell", "reached", "near", "far")
 ERRORS = ("dx", "dy", "dyaw", "dpitch")
 
@@ -148,19 +148,19 @@ def main(argv=None) -> int:
     from hydra import compose, initialize_config_dir
 
     from siglona.config import from_dict
-    from siglona.evaluation import (
+    from siglona.eval.table1 import (
         EvalConfig,
         resolve_checkpoint,
         trial_env,
         trial_layout,
     )
-    from siglona.runner import _resolve_device, apply_matmul_precision
+    from siglona.runtime import apply_matmul_precision, resolve_device
 
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("evaluate", [f"eval.trials={args.trials}", "eval.runs=1", *args.overrides])
     ecfg = from_dict(EvalConfig, cfg.eval, "eval")
     ckpt = resolve_checkpoint(args.checkpoint)
-    device = _resolve_device(str(cfg.device))
+    device = resolve_device(str(cfg.device))
     apply_matmul_precision(cfg, device)
     names = list(ecfg.objects)
     per_world = trial_layout(len(names), ecfg.trials)

@@ -18,7 +18,7 @@ import math
 import torch
 from tensordict import TensorDict
 
-from .transforms import HistoryStack, KFUpsample, PinholeIntrinsics, weighted_sigma_points
+from siglona.transforms import HistoryStack, KFUpsample, PinholeIntrinsics, weighted_sigma_points
 
 
 def backproject(depth: torch.Tensor, mask: torch.Tensor, intrinsics: PinholeIntrinsics):

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from siglona.transforms._geometry import PinholeIntrinsics
+from siglona.transforms.geometry import PinholeIntrinsics
 from siglona.warp_launch import launch
 
 __all__ = ["masked_moments", "moment_sums", "moments_from_sums", "visible_weight"]

@@ -54,7 +54,7 @@ class RolloutRenderer:
 
         import mujoco
 
-        from .envs.robot import build_go2_model
+        from siglona.envs.robot import build_go2_model
 
         self.mujoco = mujoco
         cfg = dataclasses.replace(robot_cfg, visual=True)
@@ -142,7 +142,7 @@ def record_rollout(env, policy, steps: int = 150) -> dict[str, np.ndarray] | Non
 class EgoSceneRenderer:
     """Depth and target segmentation from the Go2's ego camera, with one object in the scene.
 
-    The object (an :class:`siglona.objects.ObjectGeometry` with its mesh) is a non-colliding mesh
+    The object (an :class:`siglona.envs.objects.ObjectGeometry` with its mesh) is a non-colliding mesh
     geom on a mocap body, so that its pose can be set per frame.
     """
 
@@ -151,7 +151,7 @@ class EgoSceneRenderer:
 
         import mujoco
 
-        from .envs.robot import build_go2_spec
+        from siglona.envs.robot import build_go2_spec
 
         self.mujoco = mujoco
         spec = build_go2_spec(dataclasses.replace(robot_cfg, visual=False))

@@ -2,8 +2,8 @@
 ``python evaluate.py`` evaluates by default): actor, critic, counters and metadata; the optimiser
 state and the curriculum's replay store are left out (not needed to evaluate or export).
 
-    python tools/ship_policy.py outputs/<run>/checkpoint.pt [--note "trained on ..."]
-    python tools/ship_policy.py <ckpt> <ckpt> ... --out-dir <dir> [--prefix <name>]
+    python -m siglona.deploy.ship outputs/<run>/checkpoint.pt [--note "trained on ..."]
+    python -m siglona.deploy.ship <ckpt> <ckpt> ... --out-dir <dir> [--prefix <name>]
 
 With ``--out-dir``, each checkpoint is stripped into ``<dir>/<prefix>_it<iteration>.pt``.
 """
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 
-from siglona.evaluation import shipped_policy_path
-from siglona.ppo import load_checkpoint, save_checkpoint
+from siglona.eval.table1 import shipped_policy_path
+from siglona.checkpoint import load_checkpoint, save_checkpoint
 
 
 def ship(src: Path, state: dict, out: Path, note: str) -> None:

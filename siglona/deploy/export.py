@@ -1,7 +1,7 @@
 """Export a trained actor (normaliser + encoders + MLP, deterministic action) to TorchScript and
 ONNX, with the observation layout and normalisation written into the files' metadata.
 
-``python -m siglona.export outputs/<run>/checkpoint.pt --out exported/``
+``python -m siglona.deploy.export outputs/<run>/checkpoint.pt --out exported/``
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import torch
 
-from .modules import export_actor
-from .ppo import load_checkpoint
+from siglona.modules import export_actor
+from siglona.checkpoint import load_checkpoint
 
 OBS_LAYOUT = {
     "proprio": "[16]: projected gravity (3), base linear velocity in the base frame (3, m/s), base "
@@ -30,7 +30,7 @@ OBS_LAYOUT = {
 
 def input_shapes(exported, train_cfg: dict) -> list[tuple[int, ...]]:
     """Per-sample shapes of the exported actor's inputs, in its input order."""
-    from .evaluation import policy_specs
+    from siglona.eval.table1 import policy_specs
 
     obs, _ = policy_specs(train_cfg)
     return [tuple(obs[k].shape[1:]) for k in exported.input_keys]
@@ -62,7 +62,7 @@ def metadata(exported, state: dict, shapes) -> dict:
 def export(checkpoint: str | Path, out_dir: str | Path, onnx: bool = True) -> dict[str, Path]:
     """Write ``actor.pt`` (TorchScript, metadata in its extra file ``siglona.json``) and, if the
     ``onnx`` package is present, ``actor.onnx`` (metadata in ``metadata_props``)."""
-    from .evaluation import _actor_from_state
+    from siglona.eval.table1 import _actor_from_state
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -185,13 +185,13 @@ def bar_chart(rows: dict[str, dict[str, dict]], objects, path: Path) -> bool:
 
 def load_policy_from_checkpoint(path: str | Path, env, device):
     """The actor of a training checkpoint, rebuilt from the config saved in it."""
-    from .modules import build_policy
-    from .ppo import load_checkpoint
+    from siglona.modules import build_policy
+    from siglona.checkpoint import load_checkpoint
 
     state = load_checkpoint(path, map_location=device)
     meta = state.get("meta", {})
     if "config" not in meta:
-        raise ValueError(f"{path} holds no training config (meta.config); was it written by siglona.ppo?")
+        raise ValueError(f"{path} holds no training config (meta.config); was it written by siglona.rl.ppo?")
     train_cfg = json.loads(meta["config"])
     parts = build_policy(train_cfg["policy"], env.action_spec, observation_spec=env.observation_spec)
     parts.actor.load_state_dict(state["actor"])
@@ -208,9 +208,9 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     ``(env, policy, state, train_cfg)`` (``state``: the checkpoint as loaded)."""
     from omegaconf import OmegaConf
 
-    from .config import to_container
-    from .pipeline import make_siglona_env
-    from .ppo import load_checkpoint
+    from siglona.config import to_container
+    from siglona.envs.pipeline import make_siglona_env
+    from siglona.checkpoint import load_checkpoint
 
     meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
     if "config" not in meta:
@@ -243,8 +243,8 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
 def evaluate(cfg, run_dir: str | Path) -> dict:
     """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
     ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
-    from .config import from_dict, to_container
-    from .runner import _resolve_device, apply_matmul_precision
+    from siglona.config import from_dict, to_container
+    from siglona.runtime import apply_matmul_precision, resolve_device
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -252,7 +252,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     if not ecfg.checkpoints:
         raise ValueError("eval.checkpoints is empty: pass eval.checkpoints=[path/to/checkpoint.pt,...]")
     checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
-    device = _resolve_device(str(cfg.device))
+    device = resolve_device(str(cfg.device))
     apply_matmul_precision(cfg, device)
     objects = list(ecfg.objects)
     n_obj = len(objects)
@@ -333,7 +333,7 @@ def policy_specs(train_cfg: dict):
         n_obs = int(task["proprio"]["history"]) * 46
         return (Composite(policy_obs=Unbounded((1, n_obs)), critic_obs=Unbounded((1, 60)), shape=(1,)),
                 Unbounded((1, 12)))
-    from .envs.loco_manip import CRITIC_SIZE, PROPRIO_SIZE
+    from siglona.envs.loco_manip import CRITIC_SIZE, PROPRIO_SIZE
 
     hist = train_cfg["perception"]["history"]
     bound = torch.tensor(task["action_clip"], dtype=torch.float32) * float(task["action_bound_scale"])
@@ -345,7 +345,7 @@ def policy_specs(train_cfg: dict):
 
 def _actor_from_state(state: dict):
     """The trained actor of a checkpoint (with its normaliser), on the CPU."""
-    from .modules import build_policy
+    from siglona.modules import build_policy
 
     meta = state.get("meta", {})
     if "config" not in meta:

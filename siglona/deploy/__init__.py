@@ -1,0 +1,1 @@
+"""Deployment: the actor exported (TorchScript, ONNX), the on-board runner, shipping a policy."""
