@@ -12,7 +12,12 @@ defaults:
   - _self_
 
 seed: 0
-device: cuda
+# auto: CUDA where torch sees a GPU, else the CPU; or cpu, cuda, cuda:1
+device: auto
+# auto: the fastest form of every part that this device and policy allow (on a GPU: collection
+# and update each one CUDA graph, Warp perception kernels, a bf16 update); eager: every part in
+# its plain form, float32 (debugging). siglona/speed.py says what each part is.
+speed: auto
 # float32 matrix products on CUDA (torch.set_float32_matmul_precision): high = TF32 (Ampere and
 # later, what cuDNN's convolutions use by default), highest = full float32. CPU runs ignore it.
 matmul_precision: high

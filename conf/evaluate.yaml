@@ -16,7 +16,6 @@ eval:
   wandb_table: true
   controller: null    # low-level controller (null: the one each checkpoint was trained with)
   parallel_runs: true # the runs side by side in one env (runs x objects x trials worlds); false: one after another
-  compile_task: false # torch.compile the task step (off: ~900 steps per checkpoint, likely too few to earn back its compile)
   average_checkpoints: true # rows of one run at several checkpoints: also a row of their mean (± std across the checkpoints)
 
 hydra:

@@ -3,23 +3,19 @@
 Prints one table per device. Rows, each as env-steps/s and as a ratio to the raw physics rate
 measured in the same run (policy steps, i.e. ``decimation`` physics steps each):
 
-* ``physics``        graph-captured ``mjw.step`` x decimation on the Go2 model
-* ``loco_env``       LocomotionEnv step (random actions)
-* ``loco_collect``   torchrl Collector with the controller policy
-* ``loco_ppo``       one full PPO iteration of the locomotion task (collection + update)
-* ``siglona_env``    LocoManipEnv step with the low-level controller
-* ``siglona_tf``     the same plus the perception transforms (Sigma Points eager)
-* ``siglona_tf_compile``  the same with the Sigma Points through ``torch.compile``
-* ``siglona_collect``/``siglona_ppo``  collection with the SigLoMa policy / a full PPO iteration
-* ``loco_ppo_compile``/``siglona_ppo_compile``  the PPO iteration with ``algo.compile=true`` and
-  ``algo.compile_policy=true`` (``--iterations`` should then be >= 3: the first ones compile and
-  record the CUDA graphs); ``*_collect_compile``: the collection of those iterations. An
-  ``algo.compile_policy`` of ``--set`` holds in every row (``--set algo.compile_policy=false``
-  times the compiled loss with the policy as training runs it by default)
+* ``physics``          graph-captured ``mjw.step`` x decimation on the Go2 model
+* ``loco_env``         LocomotionEnv step (random actions)
+* ``loco_collect``     the collection of a PPO iteration of the locomotion task
+* ``loco_ppo``         one full PPO iteration of the locomotion task (collection + update)
+* ``siglona_env``      LocoManipEnv step with the low-level controller (random actions)
+* ``siglona_tf``       the same plus the perception transforms
+* ``siglona_collect``  the collection of a SigLoMa PPO iteration (its policy included)
+* ``siglona_ppo``      one full SigLoMa PPO iteration
 
-The SigLoMa rows use the task's defaults, so on CUDA its step after the physics is compiled
-(``task.compile: null``); ``--set task.compile=false`` times the eager step. Every task and size
-compiles its functions anew (``torch._dynamo.reset()``), with static shapes as one training run.
+Every row runs the config's speed plan (``speed=auto`` by default; ``--set speed=eager`` for the
+eager baseline). The PPO rows report the last of ``--iterations`` iterations (the first ones
+compile and capture). Every task and size compiles its functions anew
+(``torch._dynamo.reset()``), with static shapes as one training run.
 """
 
 from __future__ import annotations
@@ -67,7 +63,9 @@ def bench_physics(nworld, device, steps):
 def bench_task(task: str, nworld, device, steps, iterations, rows: set, controller=None, overrides=()):
     from .config import to_container
     from .modules import build_policy
-    from siglona.rl.ppo import PPO, PPOConfig
+    from siglona.rl.ppo import PPOConfig
+    from siglona.rl.trainer import Trainer
+    from siglona.speed import plan_for
     from .config import from_dict
     from siglona.envs.pipeline import make_env
     from siglona.runtime import apply_matmul_precision
@@ -88,7 +86,8 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
         gc.collect()  # the previous task's env and buffers
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
-    env = make_env(cfg, device)
+    speed = plan_for(cfg, device)
+    env = make_env(cfg, device, speed=speed)
     out = {}
     base = getattr(env, "base_env", env)
     td = env.reset()
@@ -101,58 +100,38 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     for t in parts.primers:
         env.append_transform(t)
     parts.actor.to(device), parts.critic.to(device)
-    if task == "siglona" and rows & {"siglona_tf", "siglona_tf_compile"}:
+    if task == "siglona" and "siglona_tf" in rows:
         state = {"td": env.reset()}
 
         def step_tf():
             with torch.no_grad():
                 state["td"] = env.rand_step(state["td"])
                 state["td"] = state["td"]["next"].exclude("reward", "done", "terminated", "truncated", "success")
-        from .transforms import SigmaPointTransform
-
-        sp = [t for t in env.transform if isinstance(t, SigmaPointTransform)]
-        configured = [t.compiled for t in sp]
-        for t in sp:  # eager Sigma Points (perception.sigma.compile is on by default on CUDA)
-            t.compiled = False
         out["siglona_tf"] = _rate(step_tf, steps, nworld, device)
-        if "siglona_tf_compile" in rows:  # the same env, Sigma Points through torch.compile
-            for t in sp:
-                t.compiled = True
-            out["siglona_tf_compile"] = _rate(step_tf, steps, nworld, device)
-        for t, on in zip(sp, configured):  # the collection and PPO rows run the configuration
-            t.compiled = on
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     algo.max_iterations = iterations
     algo.save_every = 10**9
     algo.print_every = 1
     import tempfile
 
-    variants = [("", False)] if rows & {f"{task}_collect", f"{task}_ppo"} else []
-    variants += [("_compile", True)] if rows & {f"{task}_ppo_compile", f"{task}_collect_compile"} else []
-    policy_set = any(o.split("=", 1)[0].lstrip("+~") == "algo.compile_policy" for o in overrides)
-    for suffix, compiled in variants:
-        algo.compile = compiled
-        algo.compile_policy = bool(cfg.algo.compile_policy) if policy_set else compiled
+    if rows & {f"{task}_collect", f"{task}_ppo"}:
         with tempfile.TemporaryDirectory() as tmp:
-            # PPO's one line per iteration (fps, collect_fps) on stdout as it comes, so that a run cut
-            # short keeps what it measured (a progress bar instead where stderr is a terminal)
-            print(f"{nworld} worlds, {task}{suffix}: {iterations} PPO iterations", flush=True)
-            ppo = PPO(env, parts, algo, run_dir=tmp, progress=True)
+            # the trainer's one line per iteration (fps, collect_fps) on stdout as it comes, so that a
+            # run cut short keeps what it measured (a progress bar instead where stderr is a terminal)
+            print(f"{nworld} worlds, {task}: {iterations} PPO iterations", flush=True)
+            trainer = Trainer(env, parts, algo, speed=speed, run_dir=tmp, progress=True)
             logs = {}
-            ppo.train(on_iteration=lambda p, l: logs.update(l))  # the last iteration's rates
-        if f"{task}_collect{suffix}" in rows:
-            out[f"{task}_collect{suffix}"] = logs.get("fps_collect", float("nan"))
-        if f"{task}_ppo{suffix}" in rows:
-            out[f"{task}_ppo{suffix}"] = logs.get("fps", float("nan"))
+            trainer.train(on_iteration=lambda t, l: logs.update(l))  # the last iteration's rates
+        out[f"{task}_collect"] = logs.get("fps_collect", float("nan"))
+        out[f"{task}_ppo"] = logs.get("fps", float("nan"))
     if torch.device(device).type == "cuda":
         # torch's allocations only (Warp keeps the physics state in its own memory pool)
         out[f"{task}_gpu_mem_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return out
 
 
-ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_collect_compile", "loco_ppo", "loco_ppo_compile",
-            "siglona_env", "siglona_tf", "siglona_tf_compile", "siglona_collect", "siglona_collect_compile",
-            "siglona_ppo", "siglona_ppo_compile")
+ALL_ROWS = ("physics", "loco_env", "loco_collect", "loco_ppo", "siglona_env", "siglona_tf", "siglona_collect",
+            "siglona_ppo")
 
 
 def main(argv=None):
@@ -162,13 +141,11 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--rows", nargs="+", default=list(ALL_ROWS), choices=ALL_ROWS)
-    ap.add_argument("--compile-at", type=int, nargs="+", default=None,
-                    help="sizes for the *_ppo_compile rows (default: every size; each compiles anew)")
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--controller", default=None, help="low-level controller file for the SigLoMa rows "
                     "(default: the shipped one; throughput does not depend on its weights)")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                    help="config overrides for every task, e.g. policy.tcn.impl=conv matmul_precision=highest")
+                    help="config overrides for every task, e.g. speed=eager matmul_precision=highest")
     args = ap.parse_args(argv)
     cuda = torch.device(args.device).type == "cuda"
     nworlds = args.nworld or ([1024, 4096, 8192, 16384] if cuda else [16, 64])
@@ -178,14 +155,12 @@ def main(argv=None):
     results = {}
     for n in nworlds:
         r = {}
-        here = rows - ({"loco_ppo_compile", "siglona_ppo_compile", "loco_collect_compile", "siglona_collect_compile"}
-                       if args.compile_at and n not in args.compile_at else set())
+        here = rows
         if "physics" in here:
             r["physics"] = bench_physics(n, args.device, steps)
             print(f"{n} worlds, physics: {r['physics']:.4g} steps/s", flush=True)
         for task in ("loco", "siglona"):
-            if here & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_ppo_compile", f"{task}_tf",
-                       f"{task}_tf_compile", f"{task}_collect_compile"}:
+            if here & {f"{task}_env", f"{task}_collect", f"{task}_ppo", f"{task}_tf"}:
                 try:
                     r.update(bench_task(task, n, args.device, steps, args.iterations, here, args.controller,
                                         args.set))
@@ -198,7 +173,7 @@ def main(argv=None):
                 json.dump({"device": name, "overrides": args.set, "results": results}, f, indent=2)
     extra = f"; {' '.join(args.set)}" if args.set else ""
     print(f"\nsiglona throughput on {name} (env-steps/s; ratio to raw physics in the same run{extra})")
-    w = max(len(r) for r in ALL_ROWS) + 1  # the longest row name (siglona_collect_compile) and a space
+    w = max(len(r) for r in ALL_ROWS) + 1
     head = f"{'row':<{w}}" + "".join(f"{n:>22}" for n in nworlds)
     print(head)
     for row in ALL_ROWS:

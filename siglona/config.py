@@ -7,6 +7,7 @@ clear error that names its full path (``task.commands.vx_range``), never silentl
 from __future__ import annotations
 
 import dataclasses
+import types
 import typing
 from collections.abc import Mapping
 from typing import Any
@@ -62,12 +63,39 @@ def to_container(cfg: Any) -> Any:
     return cfg
 
 
+_SCALARS = (bool, int, float, str)
+
+
+def _scalar_types(ftype) -> tuple | None:
+    """The plain types a field annotated ``ftype`` takes (``int``, ``float | None``, ...), or None
+    for any other annotation (lists, dicts, dataclasses), which are not checked here."""
+    if ftype in _SCALARS:
+        return (ftype,)
+    if typing.get_origin(ftype) not in (typing.Union, types.UnionType):
+        return None
+    args = typing.get_args(ftype)
+    if args and all(a in _SCALARS or a is type(None) for a in args):
+        return args
+    return None
+
+
+def _check_type(value, types: tuple, path: str) -> None:
+    if value is None and type(None) in types:
+        return
+    ok = any(isinstance(value, t) and not (t in (int, float) and isinstance(value, bool)) for t in types)
+    ok |= float in types and isinstance(value, int) and not isinstance(value, bool)
+    if not ok:
+        names = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+        raise ConfigError(f"{path} must be {names}, got {value!r}")
+
+
 def from_dict(cls, data: Mapping | None, path: str = ""):
     """Instantiate dataclass ``cls`` from ``data``, recursing into dataclass-typed fields.
 
     Raises:
-        ConfigError: on a key that is not a field of ``cls`` (its path is in the message), or when
-            the dataclass' own validation rejects a value.
+        ConfigError: on a key that is not a field of ``cls`` (its path is in the message), a value
+            of the wrong plain type (``env.num_envs=abc``), or when the dataclass' own validation
+            rejects a value.
     """
     data = to_container(data) or {}
     if not isinstance(data, Mapping):
@@ -85,6 +113,9 @@ def from_dict(cls, data: Mapping | None, path: str = ""):
     for name, value in data.items():
         sub = f"{path}.{name}" if path else name
         ftype = hints.get(name)
+        types = _scalar_types(ftype)
+        if types is not None:
+            _check_type(value, types, sub)
         if dataclasses.is_dataclass(ftype) and isinstance(value, Mapping):
             kwargs[name] = from_dict(ftype, value, sub)
         elif isinstance(value, list) and typing.get_origin(ftype) is tuple:

@@ -12,9 +12,26 @@ import torch
 from siglona.config import ConfigError
 
 
+_said_device: set[str] = set()
+
+
 def resolve_device(name: str) -> str:
+    """The torch device of a ``device`` config value: ``auto`` is CUDA where torch sees a GPU, else
+    the CPU (said once); an explicit ``cuda`` without one is an error."""
+    name = str(name)
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+        if name not in _said_device:
+            _said_device.add(name)
+            print(f"siglona: device=auto -> {name}" + ("" if name == "cuda" else " (torch sees no CUDA device)"),
+                  flush=True)
+        return name
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device={name!r} but torch sees no CUDA device; pass device=cpu")
+        raise ConfigError(f"device={name!r} but torch sees no CUDA device; pass device=auto or device=cpu")
+    try:
+        torch.device(name)
+    except (RuntimeError, ValueError) as err:
+        raise ConfigError(f"device={name!r} is not a torch device ({err}); use auto, cpu or cuda") from None
     return name
 
 

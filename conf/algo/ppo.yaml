@@ -22,11 +22,3 @@ deadline: null      # Unix time at which to stop (wall-clock limit of a job)
 save_every: 100
 keep_every: null    # also keep checkpoint_it<N>.pt every N iterations (equal-budget comparisons)
 log_every: 1
-compile: null       # torch.compile the loss (forward + backward) of each minibatch and GAE's critic calls; null: on for CUDA
-                    # (non-recurrent policies; 1.87x per SigLoMa PPO iteration on an H200), off on CPU
-compile_mode: null  # null: reduce-overhead (CUDA graphs) on CUDA, default on CPU
-compile_policy: false    # torch.compile the collector's policy call (torchrl Collector(compile_policy=))
-cudagraph_policy: false  # capture it as a CUDA graph (Collector(cudagraph_policy=); CUDA only; H100, 8192 worlds: collection 1.01x, PPO iteration 0.93x)
-cudagraph_rollout: false  # the whole batch (policy, env step, partial reset, physics) as one CUDA graph (siglona.rl.graphed; CUDA; needs env.sync_free_reset=true; part of +speed=graphs)
-cudagraph_update: false  # the update (GAE, every epoch and minibatch) as one CUDA graph (siglona.rl.update_graph; CUDA; needs the compiled loss; part of +speed=graphs: H100, 8192 worlds, PPO iteration 2.06x the rollout graph alone)
-amp: null           # bf16: the update's loss forward under torch.autocast(bfloat16) (opt-in, part of +speed=graphs; with the update graph, 8192 worlds: PPO iteration 1.16x on an H100, 1.13x on an H200; without it, H100: 0.94x)

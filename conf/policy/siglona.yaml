@@ -8,13 +8,11 @@ tcn:
   kernel_size: 5
   dropout: 0.1
   convs_per_block: 2
-  impl: auto          # auto (last for the policy's last-step output; sequences: gemm on CUDA, conv on CPU) | conv | gemm | last (gemm at only the steps the last output reads): same network, see siglona/modules/tcn.py
 mlp_encoder_hidden: [128, 32]
 short_encoder_hidden: []
 gru:
   hidden_size: 32
   num_layers: 1
-  backend: scan       # scan (resets masked: no host reads, compilable) | pad (split at resets, cuDNN)
 distribution: tanh_normal
 init_std: 1.0
 normalize_obs: true

@@ -10,10 +10,6 @@ base: go2                 # the simulated Go2 under the learned low-level contro
 controller: default       # shipped siglona/assets/go2_controller.pt, else outputs/controllers/go2_controller.pt; or a path (TorchScript too)
 controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
-compile: null             # torch.compile the task's torch code after the physics of each step; null: on for CUDA
-compile_mode: null        # its torch.compile mode (null: default; reduce-overhead: CUDA graphs where inductor records them)
-compile_reset: false      # the reset's maths compiled too: object and targets, camera, Go2 state and fields, first observation, and TorchRL's merge of the reset into the step's data (opt-in; timed only with the others of +speed=graphs)
-compile_controller: false # the low-level controller's step before the physics compiled: frame, history, controller, joint targets (opt-in; timed only with the others of +speed=graphs)
 reset_forward: false      # MuJoCo's forward pass after a reset: not needed (the reset observation reads only qpos / qvel; the next step recomputes the rest; same rollout); true for terms that read xpos, contacts or sensors of a reset world
 objects:
   names: [cuboid, sphere, cylinder, box, basket]

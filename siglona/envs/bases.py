@@ -75,12 +75,12 @@ class ControlledGo2:
     _refill = _refill_eager
 
     def compile_reset(self, mode: str | None = None) -> None:
-        """The reset's computation after its draws through ``torch.compile`` (``task.compile_reset``):
+        """The reset's computation after its draws through ``torch.compile`` (the speed plan's ``compile_reset``):
         the Go2's standing state and model fields, and the controller's first history."""
         from ..config import CompiledOrEager
 
         self.go2.compile_reset(mode)
-        self._refill = CompiledOrEager(self._refill_eager, "task.compile_reset", "controller history reset", mode)
+        self._refill = CompiledOrEager(self._refill_eager, "speed=auto", "controller history reset", mode)
 
     def apply_commands(self, cmd: torch.Tensor):
         u = None
@@ -102,10 +102,10 @@ class ControlledGo2:
 
     def compile_controller(self, mode: str | None = None) -> None:
         """The controller's step before the physics (``_command_eager``) through ``torch.compile``
-        (``task.compile_controller``); the noise draw and the Warp physics stay eager."""
+        (the speed plan's ``compile_controller``); the noise draw and the Warp physics stay eager."""
         from ..config import CompiledOrEager
 
-        self._command = CompiledOrEager(self._command_eager, "task.compile_controller", "controller step", mode)
+        self._command = CompiledOrEager(self._command_eager, "speed=auto", "controller step", mode)
 
     def fell(self) -> torch.Tensor:
         base_contact = self.go2.contacts()["base"]

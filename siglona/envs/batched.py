@@ -40,7 +40,7 @@ class ResetMerge:
         from ..config import CompiledOrEager
 
         self.compile = bool(compile)
-        self.fn = CompiledOrEager(_where_merge, "task.compile_reset", "reset merge") if compile else _where_merge
+        self.fn = CompiledOrEager(_where_merge, "speed=auto", "reset merge") if compile else _where_merge
         self._split = {}
 
     def __call__(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase, reset: torch.Tensor):
@@ -86,7 +86,7 @@ class SyncFreeReset:
     sync_free_reset: bool = False
     # The merge of a partial reset into the step's data through ``ResetMerge`` (one compiled
     # function) instead of tensordict's per-key ``where``, on either path; the SigLoMa pipeline sets
-    # it with ``task.compile_reset``.
+    # it with the speed plan's ``compile_reset``.
     compile_reset_merge: bool = False
     _reset_merge: ResetMerge | None = None
 

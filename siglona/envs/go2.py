@@ -243,12 +243,12 @@ class Go2:
 
     def compile_reset(self, mode: str | None = None) -> None:
         """Send the reset's computation after its draws (standing state, model fields) through
-        ``torch.compile`` (``task.compile_reset``); the draws stay eager, in the same order."""
+        ``torch.compile`` (the speed plan's ``compile_reset``); the draws stay eager, in the same order."""
         from ..config import CompiledOrEager
 
-        self._standing_state = CompiledOrEager(self._standing_state_eager, "task.compile_reset",
+        self._standing_state = CompiledOrEager(self._standing_state_eager, "speed=auto",
                                                "Go2 standing state", mode)
-        self._model_fields = CompiledOrEager(self._model_fields_eager, "task.compile_reset",
+        self._model_fields = CompiledOrEager(self._model_fields_eager, "speed=auto",
                                              "Go2 model fields", mode)
 
     def _standing_state_eager(self, mask, origin_xy, u_xy, yaw, u_joint, u_lin, u_ang):

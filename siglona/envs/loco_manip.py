@@ -17,7 +17,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from ..config import TORCH_COMPILE_MODES, CompiledOrEager
+from ..config import CompiledOrEager
 from siglona.transforms.geometry import PinholeIntrinsics, rotate_vectors, small_matmul
 from . import rewards as R
 from .bases import ControlledGo2, IdealTracker
@@ -101,23 +101,12 @@ class LocoManipConfig:
     controller: str = "default"     # a controller file; "default": see controller.default_controller_path
     controller_obs_size: int | None = None  # input width of a TorchScript controller
     min_gravity_z: float = -0.5
-    # torch.compile the task's torch code after the physics of each step (state, success,
-    # rewards, curriculum, statistics, observation): fewer, fused kernels; compiles at the first step.
-    # None: on for CUDA (1.37x for the env step, 1.23x for the compiled PPO iteration at 8192 worlds
-    # on an H100), off on the CPU
-    compile: bool | None = None
-    # torch.compile mode of that step: None (inductor's default) or "reduce-overhead" (CUDA graphs
-    # where inductor can record them), "max-autotune", ...
-    compile_mode: str | None = None
-    # torch.compile the reset's torch code the same way (with compile_mode): the object placement
-    # and task targets, the camera mount, the Go2's standing state and model fields, and the first
-    # observation; the random draws and the physics reset stay eager, in the eager order. The
-    # SigLoMa pipeline compiles TorchRL's merge of the reset into the step's data with it
-    # (``SyncFreeReset.compile_reset_merge``). Opt-in: not yet timed on a GPU.
+    # The env's parts in the form of the speed plan (siglona.speed; make_siglona_env sets them):
+    # the task step after the physics, the reset's maths and the controller step through
+    # torch.compile (the random draws and the physics stay eager, in the eager order), each
+    # falling back to its eager form with one warning if its compiled form fails.
+    compile: bool = False
     compile_reset: bool = False
-    # torch.compile the low-level controller's step before the physics (its observation frame and
-    # history, the controller, the joint targets; the noise draw and the physics stay eager), with
-    # compile_mode. Opt-in: not yet timed on a GPU. A TorchScript controller falls back to eager.
     compile_controller: bool = False
     # MuJoCo's forward pass over every world after a reset (go2 base). Off: the reset's
     # observation reads only the Go2's qpos / qvel and the task's torch state, and the next step's
@@ -130,13 +119,12 @@ class LocoManipConfig:
     # (siglona.envs.view.reset_view), not torch ops over every world: a sync-free reset runs every
     # step over every world, and only the worlds that ended keep it. The same values (up to the
     # rounding of another kernel); the rows of the worlds not reset are left unwritten, as a
-    # partial reset does not keep them. From env.masked_reset.
+    # partial reset does not keep them.
     masked_reset: bool = False
     # The step's view of the object (its cloud in the camera frame and the count of its visible
     # points) through the same Warp kernel over every world, one pass that writes the cloud and
-    # counts, where the compiled torch step writes the cloud and reads it back; the SigmaPoint
-    # transform's step moments likewise (SigmaPointTransform(warp_step=True)). The same values up
-    # to the rounding of another kernel. From env.warp_perception.
+    # counts; the SigmaPoint transform's step moments likewise (SigmaPointTransform(warp_step=True)).
+    # The same values up to the rounding of another kernel.
     warp_perception: bool = False
     objects: ObjectSetConfig = field(default_factory=ObjectSetConfig)
     spawn: SpawnConfig = field(default_factory=SpawnConfig)
@@ -159,20 +147,8 @@ class LocoManipConfig:
             raise ValueError(f"task.success_end must be truncate or terminate, got {self.success_end!r}")
         if self.base not in ("go2", "ideal"):
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
-        if self.compile not in (None, True, False):
-            raise ValueError(f"task.compile must be true, false or null, got {self.compile!r}")
-        if self.compile_reset not in (True, False):
-            raise ValueError(f"task.compile_reset must be true or false, got {self.compile_reset!r}")
         if self.reset_forward not in (True, False):
             raise ValueError(f"task.reset_forward must be true or false, got {self.reset_forward!r}")
-        if not isinstance(self.masked_reset, bool):
-            raise ValueError(f"env.masked_reset must be true or false, got {self.masked_reset!r}")
-        if not isinstance(self.warp_perception, bool):
-            raise ValueError(f"env.warp_perception must be true or false, got {self.warp_perception!r}")
-        if self.compile_controller not in (True, False):
-            raise ValueError(f"task.compile_controller must be true or false, got {self.compile_controller!r}")
-        if self.compile_mode not in TORCH_COMPILE_MODES:
-            raise ValueError(f"task.compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
@@ -197,6 +173,9 @@ class LocoManipEnv(BatchedEnv):
     Action ``"action"`` [N, 4] = [v_x, v_y, w_z, pitch], bounded at ``action_bound_scale`` times the
     clip of paper table 6; the env clips it and r_limit penalises the excess.
     """
+
+    # the statistics of pop_stats that a one-line progress summary shows
+    summary_keys = ("success_rate", "uniform/success_rate", "episode_length_s", "fall_rate")
 
 
     def __init__(self, cfg: LocoManipConfig, seed: int = 0, controller=None):
@@ -223,24 +202,19 @@ class LocoManipEnv(BatchedEnv):
         scale = self.dt if cfg.reward.dt_scale else 1.0
         self.reward_weights = {k: float(v) * scale for k, v in cfg.reward.weights.items() if float(v) != 0.0}
         self.term_names = list(self.reward_weights)
-        use_compile = dev.type == "cuda" if cfg.compile is None else cfg.compile
-        self._after_physics = (CompiledOrEager(self._after_physics_eager, "task.compile", "task step", cfg.compile_mode)
-                               if use_compile else self._after_physics_eager)
+        self._after_physics = (CompiledOrEager(self._after_physics_eager, "speed=auto", "task step")
+                               if cfg.compile else self._after_physics_eager)
         if cfg.compile_controller and hasattr(self.base, "compile_controller"):
-            self.base.compile_controller(cfg.compile_mode)
+            self.base.compile_controller()
         if cfg.compile_reset:
             if hasattr(self.base, "compile_reset"):  # the simulated base: state, model fields, controller history
-                self.base.compile_reset(cfg.compile_mode)
-            self._place_camera = CompiledOrEager(self._place_camera_eager, "task.compile_reset",
-                                                 "camera placement", cfg.compile_mode)
-            self._reset_task = CompiledOrEager(self._reset_task_eager, "task.compile_reset",
-                                               "task reset", cfg.compile_mode)
-            self._reset_observe = CompiledOrEager(self._reset_observe_eager, "task.compile_reset",
-                                                  "reset observation", cfg.compile_mode)
-            self._reset_view = CompiledOrEager(self._view_eager, "task.compile_reset", "reset view",
-                                               cfg.compile_mode)
-            self._reset_pose = CompiledOrEager(self._object_in_camera, "task.compile_reset", "reset object pose",
-                                               cfg.compile_mode)
+                self.base.compile_reset()
+            for name, fn, what in (("_place_camera", self._place_camera_eager, "camera placement"),
+                                   ("_reset_task", self._reset_task_eager, "task reset"),
+                                   ("_reset_observe", self._reset_observe_eager, "reset observation"),
+                                   ("_reset_view", self._view_eager, "reset view"),
+                                   ("_reset_pose", self._object_in_camera, "reset object pose")):
+                setattr(self, name, CompiledOrEager(fn, "speed=auto", what))
 
         cam = cfg.robot.camera
         self.cam_rot_b = torch.tensor(cam_rotation_base_cv(cam.pitch_deg), dtype=torch.float32, device=dev)
@@ -257,7 +231,7 @@ class LocoManipEnv(BatchedEnv):
 
         z = lambda *s, **k: torch.zeros(*s, device=dev, **k)  # noqa: E731
         self.obj_idx = z(n, dtype=torch.long)
-        self._all_worlds = torch.ones(n, dtype=torch.uint8, device=dev)  # the step's mask of env.warp_perception
+        self._all_worlds = torch.ones(n, dtype=torch.uint8, device=dev)  # the step's mask of warp_perception
         self.obj_pos = z(n, 3)
         self.obj_rot = torch.eye(3, device=dev).expand(n, 3, 3).clone()
         self.obj_extents = z(n, 3)
@@ -368,7 +342,7 @@ class LocoManipEnv(BatchedEnv):
         initial state by the curriculum's mode (uniform, replayed failure, near-optimal robot pose),
         the objects and task targets, and the episode counters of the worlds in ``mask``. Returns
         the robot's start ``(xy, yaw)``. Compiled as ``self._reset_task`` when
-        ``task.compile_reset`` is on."""
+        ``compile_reset`` is on."""
         n = self.cfg.num_envs
         mode = self.asc.modes_from(d.get("mode"), n)
         state = self._uniform_state(d, fixed_objects)
@@ -401,7 +375,7 @@ class LocoManipEnv(BatchedEnv):
 
     def _place_camera_eager(self, u_pos: torch.Tensor, u_rot: torch.Tensor, mask: torch.Tensor) -> None:
         """The camera mount of the worlds in ``mask`` from uniform draws in [0, 1) (compiled as
-        ``self._place_camera`` when ``task.compile_reset`` is on)."""
+        ``self._place_camera`` when ``compile_reset`` is on)."""
         dpos = self.cam_pos_noise * (2 * u_pos - 1)
         drot = self.cam_rot_noise * (2 * u_rot - 1)
         # Perturbation in the base frame: R = Rz(yaw) Ry(pitch) Rx(roll) applied to the nominal mount.
@@ -419,7 +393,7 @@ class LocoManipEnv(BatchedEnv):
 
     def _object_in_camera(self, T_wc: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(M [N, 3, 3], t [N, 3])`` with ``p_camera = M p_object + t`` (``self._reset_pose``,
-        compiled with ``task.compile_reset``)."""
+        compiled with ``compile_reset``)."""
         T_wc = self.camera_pose() if T_wc is None else T_wc
         R_cw, t_wc = T_wc[:, :3, :3].transpose(-1, -2), T_wc[:, :3, 3]
         M = small_matmul(R_cw, self.obj_rot)
@@ -441,7 +415,7 @@ class LocoManipEnv(BatchedEnv):
     def _view_eager(self):
         """``(points_c, normals_c, visible count)`` of the reset's observation: the object's cloud
         in the camera frame and the count of its visible points (``self._reset_view``, compiled
-        with ``task.compile_reset``)."""
+        with ``compile_reset``)."""
         points_c, normals_c = self._clouds(self.camera_pose())
         return points_c, normals_c, self._visible_count(points_c, normals_c)
 
@@ -449,7 +423,7 @@ class LocoManipEnv(BatchedEnv):
 
     def _masked_view(self, mask: torch.Tensor):
         """The view of the worlds of ``mask`` only (Warp kernel): the reset's under
-        ``env.masked_reset``, the step's (every world, a uint8 mask) under ``env.warp_perception``."""
+        ``masked_reset``, the step's (every world, a uint8 mask) under ``warp_perception``."""
         M, t = self._reset_pose()
         return reset_view(mask, M, t, self.obj_idx, self.bank.points, self.bank.normals,
                           PinholeIntrinsics(*self.intrinsics))
@@ -492,7 +466,7 @@ class LocoManipEnv(BatchedEnv):
 
     def _reset_observe_eager(self, noise: torch.Tensor | None, view: tuple) -> dict:
         """The observation of the state after a reset, with the reset's ``view`` (``_view_eager``;
-        ``self._reset_observe``, compiled when ``task.compile_reset`` is on)."""
+        ``self._reset_observe``, compiled when ``compile_reset`` is on)."""
         return self._observe(self._state(view), noise)
 
     _reset_observe = _reset_observe_eager
@@ -548,8 +522,8 @@ class LocoManipEnv(BatchedEnv):
 
     def _after_physics_eager(self, action: torch.Tensor, clipped: torch.Tensor, noise: torch.Tensor | None,
                              view: tuple | None = None) -> dict:
-        """Everything of a step after the physics, on tensors only (``task.compile`` compiles it);
-        ``view``: the step's view from the Warp kernel (``env.warp_perception``)."""
+        """Everything of a step after the physics, on tensors only (``compile`` compiles it);
+        ``view``: the step's view from the Warp kernel (``warp_perception``)."""
         self.step_count += 1
         s = self._state(view)
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))

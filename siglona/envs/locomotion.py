@@ -171,6 +171,9 @@ class LocomotionEnv(BatchedEnv):
         >>> td = env.rollout(10)
     """
 
+    # the statistics of pop_stats that a one-line progress summary shows
+    summary_keys = ("reward/tracking_lin_vel", "episode_length_s", "fall_rate")
+
 
     def __init__(self, cfg: LocomotionConfig, seed: int = 0):
         self.cfg = cfg

@@ -18,19 +18,13 @@ from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from siglona.config import ConfigError, from_dict, to_container
 from siglona.envs.batched import SyncFreeReset
+from siglona.speed import EAGER, SpeedPlan, plan_for
 
 
 @dataclass
 class SigmaConfig:
     alpha_range: tuple[float, float] = (1.0, 1.5)
     min_visible: int = 10
-    # torch.compile the Sigma Point computation (SigmaPointTransform(compile=)); None: on for CUDA
-    # (+6-15 % for env + transforms on an H100), off on the CPU
-    compile: bool | None = None
-
-    def __post_init__(self):
-        if self.compile not in (None, True, False):
-            raise ValueError(f"perception.sigma.compile must be true, false or null, got {self.compile!r}")
 
 
 @dataclass
@@ -42,7 +36,6 @@ class NoiseConfig:
     max_delay_s: float = 0.05
     drop_prob: float = 0.05
     refresh_steps: tuple[int, int] = (1, 2)
-    compile: bool = False  # SigmaPointNoise(compile=): its step through torch.compile (opt-in, not yet timed on a GPU)
 
 
 @dataclass
@@ -50,7 +43,6 @@ class BlindSpotConfig:
     enabled: bool = True
     sigma: float = 0.01
     d_max: float = 0.10
-    compile: bool = False  # BlindSpotDrift(compile=): its step through torch.compile (opt-in, not yet timed on a GPU)
 
 
 @dataclass
@@ -66,7 +58,6 @@ class HistoryConfig:
     long_len: int = 10
     long_stride: int = 10
     pad: str = "zero"
-    compile: bool = False  # HistoryStack(compile=): its step and reset through torch.compile (opt-in, not yet timed on a GPU)
 
 
 @dataclass
@@ -83,31 +74,29 @@ class PerceptionConfig:
             raise ValueError(f"perception.mode must be sim50, kf5hz or raw5hz, got {self.mode!r}")
 
 
-def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0, device=None,
-                          masked_reset: bool = False, warp_step: bool = False) -> list:
-    """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period, for
-    an env on ``device`` (which decides ``sigma.compile: null``); ``masked_reset``: the Sigma
-    Points' partial reset of the reset rows only (``env.masked_reset``); ``warp_step``: their
-    step's moments in one Warp kernel (``env.warp_perception``)."""
+def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int = 0,
+                          speed: SpeedPlan = EAGER) -> list:
+    """The transform chain of ``pcfg`` for a camera config (intrinsics) and control period, in
+    the form that ``speed`` asks for: compiled steps (``compile_perception``), the Sigma Points'
+    partial reset of the reset rows only (``masked_reset``) and their step's moments in one Warp
+    kernel (``warp_perception``)."""
     from siglona.transforms import (BlindSpotDrift, HistoryStack, KFUpsample, LowRateMeasurement,
                              PinholeIntrinsics, SigmaPointNoise, SigmaPointTransform)
 
-    compile_sigma = pcfg.sigma.compile
-    if compile_sigma is None:
-        compile_sigma = device is not None and torch.device(device).type == "cuda"
+    compiled = speed.compile_perception
     K = PinholeIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
     ts = [SigmaPointTransform(intrinsics=K, alpha_range=tuple(pcfg.sigma.alpha_range),
-                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=compile_sigma,
-                              masked_reset=masked_reset, warp_step=warp_step)]
+                              min_visible=pcfg.sigma.min_visible, seed=seed, compile=compiled,
+                              masked_reset=speed.masked_reset, warp_step=speed.warp_perception)]
     nc = pcfg.noise
     if nc.enabled:
         ts.append(SigmaPointNoise(scale_std=nc.scale_std, rot_std=nc.rot_std, noise_per=nc.noise_per,
                                   max_delay_s=nc.max_delay_s, dt=dt, drop_prob=nc.drop_prob,
-                                  refresh_steps=tuple(nc.refresh_steps), seed=seed + 1, compile=bool(nc.compile)))
+                                  refresh_steps=tuple(nc.refresh_steps), seed=seed + 1, compile=compiled))
     if pcfg.mode == "sim50":
         bc = pcfg.blind_spot
         ts.append(BlindSpotDrift(sigma=bc.sigma, d_max=bc.d_max, enabled=bc.enabled, seed=seed + 2,
-                                 compile=bool(bc.compile)))
+                                 compile=compiled))
     else:
         mc = pcfg.measurement
         ts.append(LowRateMeasurement(period=mc.period, latency=mc.latency, hold=pcfg.mode == "raw5hz",
@@ -118,7 +107,7 @@ def perception_transforms(pcfg: PerceptionConfig, camera, dt: float, seed: int =
             ts.append(_held_measurement_as_sigma())
     hc = pcfg.history
     ts.append(HistoryStack(short_len=hc.short_len, long_len=hc.long_len, long_stride=hc.long_stride,
-                           pad=hc.pad, compile=bool(hc.compile)))
+                           pad=hc.pad, compile=compiled))
     ts.append(ExcludeTransform("points_c", "normals_c"))
     return ts
 
@@ -130,58 +119,69 @@ def _held_measurement_as_sigma():
     return RenameTransform(in_keys=["sigma_meas"], out_keys=["sigma_points"], create_copy=True)
 
 
-def make_siglona_env(cfg, device: str, controller=None):
-    """LocoManipEnv (from ``cfg.task``, ``cfg.robot``, ``cfg.env``) under the perception chain of
-    ``cfg.perception``."""
-    from siglona.envs.loco_manip import LocoManipConfig, LocoManipEnv
+SPEED_KEYS = ("compile", "compile_mode", "compile_reset", "compile_controller", "masked_reset", "warp_perception")
 
+
+ENV_KEYS = ("num_envs", "sim")
+
+
+def _task_kwargs(cfg, device: str, speed: SpeedPlan) -> dict:
+    """The task section of ``cfg`` with the env's sizes and the speed plan's env-side parts."""
+    unknown = sorted(set(cfg.env) - set(ENV_KEYS))
+    if unknown:
+        raise ConfigError(f"unknown key(s) {', '.join('env.' + k for k in unknown)}; env accepts: {', '.join(ENV_KEYS)}")
+    num_envs = cfg.env.num_envs
+    if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs <= 0:
+        raise ConfigError(f"env.num_envs must be a positive integer, got {num_envs!r}")
     task = dict(to_container(cfg.task))
     task.pop("name", None)
-    common = {"num_envs": int(cfg.env.num_envs), "device": device, "masked_reset": cfg.env.get("masked_reset", False),
-              "warp_perception": cfg.env.get("warp_perception", False),
-              "robot": to_container(cfg.robot), "sim": to_container(cfg.env.sim)}
-    lcfg = from_dict(LocoManipConfig, {**task, **common}, "task")
+    chosen = sorted(k for k in SPEED_KEYS if k in task)
+    if chosen:
+        raise ConfigError(f"task.{chosen[0]} is not a config key: the speed key (auto | eager) decides what "
+                          "runs compiled or as Warp kernels")
+    sim = dict(to_container(cfg.env.sim))
+    sim["graph"] = speed.physics_graph
+    return {**task, "num_envs": num_envs, "device": device, "robot": to_container(cfg.robot),
+            "sim": sim}
+
+
+def make_siglona_env(cfg, device: str, controller=None, speed: SpeedPlan | None = None):
+    """LocoManipEnv (from ``cfg.task``, ``cfg.robot``, ``cfg.env``) under the perception chain of
+    ``cfg.perception``, in the form of ``speed`` (default: the plan of the config's ``speed`` key)."""
+    from siglona.envs.loco_manip import LocoManipConfig, LocoManipEnv
+
+    speed = plan_for(cfg, device) if speed is None else speed
+    kwargs = _task_kwargs(cfg, device, speed)
+    kwargs.update(compile=speed.compile_task, compile_reset=speed.compile_reset,
+                  compile_controller=speed.compile_controller, masked_reset=speed.masked_reset,
+                  warp_perception=speed.warp_perception)
+    lcfg = from_dict(LocoManipConfig, kwargs, "task")
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
-    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), device=device,
-                               masked_reset=lcfg.masked_reset, warp_step=lcfg.warp_perception)
+    ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), speed=speed)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
-    env.sync_free_reset = sync_free_reset(cfg)
-    env.compile_reset_merge = lcfg.compile_reset  # the merge of a partial reset, compiled with the rest of it
+    env.sync_free_reset = speed.sync_free_reset
+    env.compile_reset_merge = speed.compile_reset  # the merge of a partial reset, compiled with the rest of it
     return env
 
 
 class SyncFreeTransformedEnv(SyncFreeReset, TransformedEnv):
     """A ``TransformedEnv`` whose partial resets read nothing on the host when ``sync_free_reset``
-    is set (``env.sync_free_reset``; see ``SyncFreeReset``). siglona's transforms reset only the
-    worlds of the mask."""
+    is set (see ``SyncFreeReset``). siglona's transforms reset only the worlds of the mask."""
 
 
-def sync_free_reset(cfg) -> bool:
-    """``env.sync_free_reset`` of a config (false where a config predates it)."""
-    value = cfg.env.get("sync_free_reset", False)
-    if value not in (True, False):
-        raise ValueError(f"env.sync_free_reset must be true or false, got {value!r}")
-    return bool(value)
-
-
-def make_env(cfg, device: str):
-    """The (transformed) TorchRL env that ``cfg.task`` names."""
-    task = dict(to_container(cfg.task))
-    name = task.pop("name")
-    common = {
-        "num_envs": int(cfg.env.num_envs),
-        "device": device,
-        "robot": to_container(cfg.robot),
-        "sim": to_container(cfg.env.sim),
-    }
+def make_env(cfg, device: str, speed: SpeedPlan | None = None):
+    """The (transformed) TorchRL env that ``cfg.task`` names, in the form of ``speed`` (default:
+    the plan of the config's ``speed`` key)."""
+    name = str(cfg.task.name)
+    speed = plan_for(cfg, device) if speed is None else speed
     if name == "locomotion":
         from siglona.envs.locomotion import LocomotionConfig, LocomotionEnv
-        
-        lcfg = from_dict(LocomotionConfig, {**task, **common}, "task")
+
+        lcfg = from_dict(LocomotionConfig, _task_kwargs(cfg, device, speed), "task")
         env = LocomotionEnv(lcfg, seed=int(cfg.seed))
-        env.sync_free_reset = sync_free_reset(cfg)
+        env.sync_free_reset = speed.sync_free_reset
         return env
     if name == "siglona":
-        return make_siglona_env(cfg, device)
+        return make_siglona_env(cfg, device, speed=speed)
     raise ConfigError(f"task.name={name!r} is unknown; choose locomotion or siglona")

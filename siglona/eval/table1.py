@@ -64,10 +64,6 @@ class EvalConfig:
     # step is bound by launches, so about runs x faster), or one run after the other (False; each
     # run then reseeds with seed + run). The trials differ between the two, not their distribution.
     parallel_runs: bool = True
-    # torch.compile the task step (task.compile) here too. Off by default: table 1 is about 900
-    # steps per checkpoint (3 runs of 300), likely too few to earn back a compile for every new env,
-    # and every table 1 so far was measured with the eager step.
-    compile_task: bool = False
     # Rows of one training run (run name and seed) evaluated at several checkpoints also get a
     # row of their mean: per object, the mean of the checkpoints' means and the std across them.
     # One checkpoint's success can swing by tens of points between kept iterations at small
@@ -211,11 +207,12 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     from siglona.config import to_container
     from siglona.envs.pipeline import make_siglona_env
     from siglona.checkpoint import load_checkpoint
+    from siglona.speed import plan_for, without_speed_keys
 
     meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
     if "config" not in meta:
         raise ValueError(f"{ckpt} holds no training config (meta.config)")
-    tcfg = OmegaConf.create(json.loads(meta["config"]))
+    tcfg = OmegaConf.create(without_speed_keys(json.loads(meta["config"])))
     tcfg.device = device
     tcfg.seed = ecfg.seed
     tcfg.env.num_envs = num_worlds
@@ -226,14 +223,16 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
         tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
     tcfg.task.asc.enabled = False
     tcfg.task.stagger_start = False  # every trial a whole episode
-    tcfg.task.compile = bool(ecfg.compile_task)
     if ecfg.controller is not None:
         tcfg.task.controller = ecfg.controller
     elif tcfg.task.controller != "default" and not Path(str(tcfg.task.controller)).is_file():
         raise FileNotFoundError(
             f"{ckpt} was trained with the controller {tcfg.task.controller}, which is not on this "
             "machine: pass eval.controller=<file> (or eval.controller=default for the shipped one)")
-    env = make_siglona_env(tcfg, device)
+    # the env side of this evaluation's speed plan (collection and update are training's)
+    speed = plan_for(cfg, device, quiet=True).replace(cudagraph_rollout=False, cudagraph_update=False,
+                                                      compile_policy=False, compile_loss=False, bf16=False)
+    env = make_siglona_env(tcfg, device, speed=speed)
     policy, parts, train_cfg, state = load_policy_from_checkpoint(ckpt, env, device)
     for t in parts.make_primers() if parts.recurrent else []:
         env.append_transform(t)

@@ -58,6 +58,10 @@ class MultiLogger:
         for lg in self.loggers:
             lg.log_scalar(name, value, step=step)
 
+    def log_metrics(self, metrics: dict, step: int | None = None):
+        for name, value in metrics.items():
+            self.log_scalar(name, value, step=step)
+
     def log_video(self, name: str, video, step: int | None = None, fps: int = 25):
         for lg in self.loggers:
             try:

@@ -1,28 +1,28 @@
-"""PPO with TorchRL pieces: ``Collector``, ``ClipPPOLoss`` and a replay buffer sampled without
-replacement; GAE as TorchRL's module computes it (for a feed-forward critic written without host
-reads, :meth:`PPO._advantages`). The whole algorithm is :meth:`PPO.train`; every hyper-parameter comes from
-the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``).
+"""PPO, the algorithm: TorchRL's ``ClipPPOLoss``, GAE and a replay buffer sampled without
+replacement, the update over epochs and minibatches, and the KL-adaptive learning-rate rule.
+
+It knows nothing of the env or the task: :class:`siglona.rl.trainer.Trainer` collects the batches,
+calls :meth:`PPO.update` once per iteration, logs and checkpoints. Every hyper-parameter comes from
+the ``algo`` config group (paper table 6 defaults in ``conf/algo/ppo.yaml``); how fast the update
+runs (compiled loss, one CUDA graph, bf16) comes from the speed plan (:mod:`siglona.speed`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import time
+import math
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from siglona.checkpoint import save_checkpoint
-from siglona.config import TORCH_COMPILE_MODES, CompiledOrEager
+from siglona.config import CompiledOrEager
+from siglona.speed import EAGER, SpeedPlan
 
 
 @dataclass
@@ -52,54 +52,34 @@ class PPOConfig:
     # so that runs of unequal speed can be compared at the same env-step budget
     keep_every: int | None = None
     log_every: int = 1
-    print_every: int = 10  # a one-line summary on stdout when no progress bar is shown
-    # torch.compile the loss (forward and backward) of each minibatch, and GAE's critic calls (a
-    # feed-forward critic, inductor's default mode); the optimiser step stays eager so that
-    # learning-rate changes do not recompile. compile_mode None: "reduce-overhead"
-    # (CUDA graphs) on CUDA, "default" on CPU. A recurrent (gru) policy compiles with the GRU's
-    # scan backend (policy.gru.backend=scan), not with pad. compile None (the default): on for
-    # CUDA with a non-recurrent policy (1.87x per SigLoMa PPO iteration on an H200), off for a
-    # recurrent one (its compiled loss is not yet timed on a GPU) and on the CPU (no gain there,
-    # and about 85 s of compiling).
-    compile: bool | None = None
-    compile_mode: str | None = None
-    # the collector's policy call: torch.compile'd (torchrl's Collector(compile_policy=)) and / or
-    # captured as a CUDA graph (Collector(cudagraph_policy=), tensordict's CudaGraphModule)
-    compile_policy: bool = False
-    cudagraph_policy: bool = False
-    # the whole batch (steps_per_env x [policy, env step, partial reset], physics included) captured
-    # once as one CUDA graph and replayed (siglona.rl.graphed.GraphedCollector); needs CUDA and
-    # env.sync_free_reset=true; the first two batches run eagerly
-    cudagraph_rollout: bool = False
-    # the update (GAE and every epoch and minibatch) captured once as one CUDA graph and replayed
-    # (siglona.rl.update_graph.UpdateGraph): minibatch order drawn on the GPU, the learning rate a GPU
-    # tensor; needs CUDA and the compiled loss (torch.compile's default mode then); the first two
-    # updates run eagerly
-    cudagraph_update: bool = False
-    # mixed precision of the update: None (float32; TF32 products per matmul_precision) or "bf16"
-    # (the loss's forward under torch.autocast(bfloat16); parameters, Adam, GAE and collection stay
-    # float32, and the policy's outputs are cast back to float32). Not for recurrent policies.
-    amp: str | None = None
+    print_every: int = 10  # a one-line summary on stdout every print_every iterations when no progress bar is shown
 
     def __post_init__(self):
         for name in ("steps_per_env", "num_minibatches", "epochs", "max_iterations", "save_every",
-                     "log_every"):
-            if int(getattr(self, name)) <= 0:
-                raise ValueError(f"algo.{name} must be a positive integer, got {getattr(self, name)}")
-        if self.keep_every is not None and int(self.keep_every) <= 0:
-            raise ValueError(f"algo.keep_every must be a positive integer or null, got {self.keep_every}")
-        for name in ("lr", "desired_kl", "clip_epsilon"):
-            if float(getattr(self, name)) <= 0:
-                raise ValueError(f"algo.{name} must be positive, got {getattr(self, name)}")
+                     "log_every", "print_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"algo.{name} must be a positive integer, got {value!r}")
+        if self.keep_every is not None and (not isinstance(self.keep_every, int) or self.keep_every <= 0):
+            raise ValueError(f"algo.keep_every must be a positive integer or null, got {self.keep_every!r}")
+        for name in ("lr", "desired_kl", "clip_epsilon", "max_grad_norm", "critic_coeff", "lr_min", "lr_max"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"algo.{name} must be a positive number, got {value!r}")
+        if not isinstance(self.entropy_coeff, (int, float)) or not 0 <= self.entropy_coeff < math.inf:
+            raise ValueError(f"algo.entropy_coeff must be a number >= 0, got {self.entropy_coeff!r}")
+        if self.clip_value is not None and (not isinstance(self.clip_value, (int, float)) or self.clip_value <= 0):
+            raise ValueError(f"algo.clip_value must be a positive number or null, got {self.clip_value!r}")
+        if not self.lr_min <= self.lr <= self.lr_max:
+            raise ValueError(f"algo.lr must lie in [algo.lr_min, algo.lr_max], got {self.lr} outside "
+                             f"[{self.lr_min}, {self.lr_max}]")
         if not 0 < self.gamma <= 1 or not 0 <= self.lmbda <= 1:
             raise ValueError(f"algo.gamma must lie in (0, 1] and algo.lmbda in [0, 1], got "
                              f"{self.gamma}, {self.lmbda}")
-        if self.compile not in (None, True, False):
-            raise ValueError(f"algo.compile must be true, false or null (on for CUDA), got {self.compile!r}")
-        if self.compile_mode not in TORCH_COMPILE_MODES:
-            raise ValueError(f"algo.compile_mode must be a torch.compile mode or null, got {self.compile_mode!r}")
-        if self.amp not in (None, "bf16"):
-            raise ValueError(f"algo.amp must be null or bf16, got {self.amp!r}")
+        for name in ("max_minutes", "deadline"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, (int, float)) or value <= 0):
+                raise ValueError(f"algo.{name} must be a positive number or null, got {value!r}")
         if self.loss_critic_type not in ("l1", "l2", "smooth_l1"):
             raise ValueError(f"algo.loss_critic_type must be l1, l2 or smooth_l1, got {self.loss_critic_type!r}")
 
@@ -122,36 +102,33 @@ def gae_recursion(gamma: float, lmbda: float, value: torch.Tensor, next_value: t
 
 
 class PPO:
-    """PPO on a batched TorchRL env.
+    """PPO's update of a policy from batches ``[num_envs, steps_per_env]`` of a batched env.
 
     Args:
-        env: a batched env (batch size [num_envs]) on the training device.
         parts: the policy parts of :func:`siglona.modules.build_policy` (actor, critic, normalizer,
-            recurrent flag).
+            recurrent flag), on ``device``.
         cfg: :class:`PPOConfig`.
-        logger: an object with ``log_scalar(name, value, step)`` (see :mod:`siglona.logging`).
-        run_dir: where checkpoints go.
-        extra_state: callables ``() -> dict`` and ``(dict) -> None`` for state that must survive a
-            resume besides the networks (the curriculum of the loco-manipulation env).
+        num_envs: worlds per batch.
+        device: the training device.
+        speed: the speed plan's update parts (``compile_loss``, ``cudagraph_update``, ``bf16``).
     """
 
-    def __init__(self, env, parts, cfg: PPOConfig, logger=None, run_dir: str | Path = ".",
-                 get_extra_state=None, set_extra_state=None, progress: bool = True):
-        self.env = env
+    def __init__(self, parts, cfg: PPOConfig, num_envs: int, device, speed: SpeedPlan = EAGER):
         self.parts = parts
         self.actor, self.critic = parts.actor, parts.critic
         self.normalizer = parts.normalizer
         self.cfg = cfg
-        self.logger = logger
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.get_extra_state = get_extra_state
-        self.set_extra_state = set_extra_state
-        self.progress = progress
-        self.device = env.device
-        self.num_envs = int(env.batch_size[0])
+        self.speed = speed
+        self.device = torch.device(device)
+        self.num_envs = int(num_envs)
         self.frames_per_batch = self.num_envs * cfg.steps_per_env
         self.recurrent = bool(getattr(parts, "recurrent", False))
+        cuda = self.device.type == "cuda"
+        if (speed.compile_loss or speed.cudagraph_update or speed.bf16) and self.recurrent:
+            raise ValueError(f"the speed plan's update parts ({speed.summary()}) are for feed-forward policies; "
+                             "resolve_speed leaves them off for a recurrent one")
+        if speed.cudagraph_update and not cuda:
+            raise ValueError(f"the speed plan's cudagraph_update needs a CUDA device, training is on {self.device}")
 
         self.loss = ClipPPOLoss(
             self.actor, self.critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
@@ -169,55 +146,30 @@ class PPO:
         self.gae = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, average_gae=False,
                        deactivate_vmap=self.recurrent)
         self.rollout_policy = getattr(parts, "rollout_policy", None) or self.actor
-        cuda = torch.device(self.device).type == "cuda"
         dist = torch.distributed
         self.world_size = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-        self.rank = dist.get_rank() if self.world_size > 1 else 0
-        if cfg.cudagraph_update:
-            self._check_update_graph(cuda)
+        if speed.cudagraph_update and self.world_size > 1:
+            raise ValueError("the speed plan's cudagraph_update does not support several processes (the gradient "
+                             "all-reduce runs outside a graph); resolve_speed leaves it off there")
         self._lr = float(cfg.lr)
         # with the update graphed, the learning rate is a tensor on the device that Adam reads there
         # (a float would be frozen into the graph) and the KL rule changes it in place
-        self._lr_t = torch.tensor(self._lr, device=self.device) if cfg.cudagraph_update else None
+        self._lr_t = torch.tensor(self._lr, device=self.device) if speed.cudagraph_update else None
         params = list(self.loss.parameters())
         # one fused kernel for the whole parameter update on CUDA
         self.optim = torch.optim.Adam(params, lr=self._lr if self._lr_t is None else self._lr_t, fused=cuda)
         self._loss_fn = self.loss
         self._mark_step = False
-        use_compile = cfg.compile
-        if use_compile is None:
-            use_compile = cuda and not self.recurrent
-        if use_compile:
-            pads = [m for net in (self.actor, self.critic) for m in net.modules()
-                    if getattr(m, "recurrent_backend", "scan") != "scan"]
-            if pads:
-                raise ValueError("algo.compile needs policy.gru.backend=scan for a recurrent policy, "
-                                 f"the GRU's is {pads[0].recurrent_backend!r} (its sequence splitting "
-                                 "has data-dependent shapes)")
+        if speed.compile_loss:
             # with the update graphed, the loss's CUDA graph is that one: no graph trees of its own
-            mode = cfg.compile_mode or ("reduce-overhead" if cuda and not cfg.cudagraph_update else "default")
+            mode = "reduce-overhead" if cuda and not speed.cudagraph_update else "default"
             self._loss_fn = torch.compile(self.loss, mode=mode)
             # CUDA-graph trees: each minibatch's forward + backward is one step of the tree
-            self._mark_step = mode == "reduce-overhead" and cuda
-            if not self.recurrent:
-                # GAE's two critic calls over the whole batch, in inductor's default mode (fresh
-                # outputs: GAE keeps them); the eager critic's TCN concatenates its taps in
-                # separate kernels (2.1 ms of 5.5 in eager GAE at 8192 worlds, H200)
-                self._critic_value = CompiledOrEager(self._critic_value_eager, "algo.compile", "GAE critic")
-        if cfg.amp is not None and self.recurrent:
-            raise ValueError("algo.amp does not support recurrent (gru) policies")
-        self._amp = cfg.amp == "bf16"
-        if cfg.cudagraph_rollout:
-            if cfg.cudagraph_policy:
-                raise ValueError("algo.cudagraph_rollout captures the policy with the rollout: leave "
-                                 "algo.cudagraph_policy false")
-            if self.recurrent:
-                raise ValueError("algo.cudagraph_rollout does not support recurrent (gru) policies yet")
-            from siglona.rl.graphed import check_graphable
-
-            check_graphable(env)
-        if cfg.cudagraph_policy and torch.device(self.device).type != "cuda":
-            raise ValueError(f"algo.cudagraph_policy needs a CUDA device, the env is on {self.device}")
+            self._mark_step = mode == "reduce-overhead"
+            # GAE's two critic calls over the whole batch, in inductor's default mode (fresh
+            # outputs: GAE keeps them); the eager critic's TCN concatenates its taps in separate kernels
+            self._critic_value = CompiledOrEager(self._critic_value_eager, "speed=auto", "GAE critic")
+        self._amp = speed.bf16
         self._compiled_ok = False  # set once the first compiled minibatch ran
         # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
         if self.recurrent:
@@ -229,11 +181,8 @@ class PPO:
             sampler=SamplerWithoutReplacement(drop_last=True),
             batch_size=self.minibatch,
         )
-        self.iteration = 0
-        self.frames = 0
-        self.meta: dict = {}  # strings saved with every checkpoint (resolved config, commit)
         self.update_graph = None
-        if cfg.cudagraph_update:
+        if speed.cudagraph_update:
             from siglona.rl.update_graph import UpdateGraph
 
             self.update_graph = UpdateGraph(self)
@@ -242,70 +191,10 @@ class PPO:
             for t in list(self.loss.parameters()) + [b for b in self.loss.buffers()]:
                 dist.broadcast(t.data, src=0)
 
-    def _check_update_graph(self, cuda: bool) -> None:
-        """The errors of ``algo.cudagraph_update``, each naming the option that conflicts."""
-        cfg = self.cfg
-        if self.recurrent:
-            raise ValueError("algo.cudagraph_update does not support recurrent (gru) policies")
-        if self.world_size > 1:
-            raise ValueError("algo.cudagraph_update does not support distributed training (its gradient "
-                             "all-reduce runs outside a graph)")
-        if cfg.compile is False:
-            raise ValueError("algo.cudagraph_update needs the compiled loss (algo.compile true or null): "
-                             "TorchRL's eager loss reads the entropy on the host")
-        if cfg.compile_mode not in (None, "default", "max-autotune-no-cudagraphs"):
-            raise ValueError(f"algo.cudagraph_update captures the loss in its own graph: algo.compile_mode "
-                             f"must be null, default or max-autotune-no-cudagraphs, got {cfg.compile_mode!r}")
-        if not cuda:
-            raise ValueError(f"algo.cudagraph_update needs a CUDA device, the env is on {self.device}")
-
     @property
     def lr(self) -> float:
-        """Adam's learning rate now (a host read of the device tensor with ``algo.cudagraph_update``)."""
+        """Adam's learning rate now (a host read of the device tensor when the update is graphed)."""
         return float(self._lr_t) if self._lr_t is not None else self._lr
-
-    # -- checkpoints ---------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        state = {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "optimizer": self.optim.state_dict(),
-            "iteration": self.iteration,
-            "frames": self.frames,
-            "lr": self.lr,
-            "meta": dict(self.meta),
-        }
-        if self.get_extra_state is not None:
-            state["extra"] = self.get_extra_state()
-        return state
-
-    def load_state_dict(self, state: dict):
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        if "optimizer" in state:
-            self.optim.load_state_dict(state["optimizer"])
-        else:  # a stripped checkpoint (siglona.deploy.ship): the optimiser starts afresh
-            warnings.warn("the checkpoint holds no optimiser state (a shipped policy?): Adam's moments "
-                          "start from zero", stacklevel=2)
-        self.iteration = int(state["iteration"])
-        self.frames = int(state["frames"])
-        self._set_lr(float(state["lr"]))
-        if self.set_extra_state is not None and "extra" in state:
-            self.set_extra_state(state["extra"])
-        elif self.set_extra_state is not None:
-            warnings.warn("the checkpoint holds no env state (curriculum statistics, replay store): "
-                          "the env's starts afresh", stacklevel=2)
-
-    def save(self, name: str = "checkpoint.pt", extra: dict | None = None) -> Path:
-        """Write a checkpoint (rank 0 only when distributed)."""
-        if self.rank != 0:
-            return self.run_dir / name
-        state = self.state_dict()
-        if extra:
-            state.update(extra)
-        path = self.run_dir / name
-        save_checkpoint(path, state)
-        return path
 
     # -- the algorithm -------------------------------------------------------------------------
     def _set_lr(self, lr: float):
@@ -367,7 +256,7 @@ class PPO:
         # no cache of cast weights when the update is a CUDA graph: a graph must not keep tensors
         # that autocast would cast again after the optimiser step
         amp = torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self._amp,
-                             cache_enabled=not self.cfg.cudagraph_update)
+                             cache_enabled=not self.speed.cudagraph_update)
         with self._recurrent_mode(), amp:
             out = fn(mb)
         total = out["loss_objective"] + out["loss_critic"]
@@ -378,7 +267,7 @@ class PPO:
         return out
 
     def _loss_backward(self, mb: TensorDictBase) -> TensorDictBase:
-        """Loss and gradients of one minibatch, the loss compiled when ``algo.compile`` is on.
+        """Loss and gradients of one minibatch, the loss compiled when the speed plan says so.
         If the compiled loss fails on its first minibatch (an op or backend this machine's
         compiler cannot handle), training goes on with the eager loss after one warning that
         names the error."""
@@ -389,7 +278,7 @@ class PPO:
         try:
             out = self._backward(self._loss_fn, mb)
         except Exception as err:  # noqa: BLE001 - any compiler failure: say it, then run eagerly
-            warnings.warn(f"algo.compile: the compiled PPO loss failed on its first minibatch "
+            warnings.warn(f"speed=auto: the compiled PPO loss failed on its first minibatch "
                           f"({type(err).__name__}: {str(err)[:300]}); continuing with the eager loss")
             self._loss_fn, self._mark_step = self.loss, False
             return self._backward(self.loss, mb)
@@ -409,14 +298,12 @@ class PPO:
     def _advantages(self, batch: TensorDictBase) -> None:
         """GAE over ``batch`` [num_envs, T]: writes the state values of the steps and of the next
         steps, the advantages and the value targets. A feed-forward critic runs on the steps and on
-        the next steps in two calls (compiled with the loss under ``algo.compile``), and the
-        recursion runs backwards over the T steps (:func:`gae_recursion`), all without a host read.
-        TorchRL's GAE module first stacks both halves into one copy of every critic input and vmaps
-        the critic over it (with its recursion's padding most likely the six concatenations of 2.6
-        ms in an update at 8192 worlds on an H100, thirty-eighth session); it reads the next
+        the next steps in two calls (compiled with the loss when the plan compiles it), and the
+        recursion runs backwards over the T steps (:func:`gae_recursion`), all without a host read:
+        TorchRL's GAE module stacks both halves into one copy of every critic input, reads the next
         observations for NaN on the host, and its vectorised recursion splits the rows at episode
-        ends with data-dependent shapes (five host reads). Same values as the module (a test). A
-        recurrent critic goes through the module, which marks the next steps' sequence starts."""
+        ends with data-dependent shapes. Same values as the module (a test). A recurrent critic goes
+        through the module, which marks the next steps' sequence starts."""
         if self.recurrent:
             self.gae(batch)
             return
@@ -454,7 +341,7 @@ class PPO:
                 sums[key] = sums.get(key, 0.0) + out[key].detach().float().mean()
         sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach()
 
-    def _update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+    def update(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """GAE, then epochs x minibatches of ClipPPOLoss. Dropout is active in the minibatches
         (train mode) and off in collection and GAE; the observation statistics are updated after
         the epochs, so the first epoch's ratio starts at 1 up to the dropout's perturbation."""
@@ -484,105 +371,21 @@ class PPO:
         logs["value_target_mean"] = batch["value_target"].mean()
         return logs
 
-    def make_collector(self):
-        """The torchrl ``Collector`` of :meth:`train`: one batch of ``steps_per_env`` steps of every
-        env per iteration, actions sampled, the policy compiled / CUDA-graphed as configured; with
-        ``algo.cudagraph_rollout`` a :class:`siglona.rl.graphed.GraphedCollector` instead."""
-        cfg = self.cfg
-        if cfg.cudagraph_rollout:
-            from siglona.rl.graphed import GraphedCollector
+    # -- state ---------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The networks, Adam's state and the learning rate."""
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "optimizer": self.optim.state_dict(), "lr": self.lr}
 
-            policy = self.rollout_policy
-            if cfg.compile_policy:
-                policy = torch.compile(policy)
-            return GraphedCollector(self.env, policy, cfg.steps_per_env, ExplorationType.RANDOM)
-        return Collector(
-            self.env, self.rollout_policy, frames_per_batch=self.frames_per_batch, total_frames=-1,
-            device=self.device, exploration_type=ExplorationType.RANDOM, trust_policy=True,
-            auto_register_policy_transforms=False,  # siglona appends the policy's primers itself
-            track_traj_ids=False,  # unused here, and counting new trajectories reads done.any() on the host each step
-            compile_policy=cfg.compile_policy or None,
-            cudagraph_policy=cfg.cudagraph_policy,
-        )
+    def load_state_dict(self, state: dict, lr: float | None = None) -> None:
+        """Networks and Adam's state of ``state``; the learning rate ``lr`` if given, else the
+        checkpoint's."""
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        if "optimizer" in state:
+            self.optim.load_state_dict(state["optimizer"])
+        else:  # a stripped checkpoint (siglona.deploy.ship): the optimiser starts afresh
+            warnings.warn("the checkpoint holds no optimiser state (a shipped policy?): Adam's moments "
+                          "start from zero", stacklevel=2)
+        self._set_lr(float(state["lr"]) if lr is None else float(lr))
 
-    def train(self, on_iteration=None):
-        """Collect and update until ``max_iterations`` or ``max_minutes``; returns the last logs.
-
-        ``on_iteration(ppo, logs)`` is called after each iteration (for videos, evaluation)."""
-        import json
-        import sys
-
-        cfg = self.cfg
-        self._train_mode(False)  # collection without dropout (the collector's spec probe included)
-        collector = self.make_collector()
-        if self.iteration == 0 and self.normalizer is not None:
-            # Seed the observation statistics from the initial states.
-            self.normalizer.update(self.env.reset())
-        bar = None
-        metrics = open(self.run_dir / "metrics.jsonl", "a")
-        if self.progress and sys.stderr.isatty():
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=cfg.max_iterations, initial=self.iteration, unit="it", dynamic_ncols=True)
-        start = time.perf_counter()
-        t_last = start
-        logs: dict = {}
-        try:
-            for batch in collector:
-                if cfg.cudagraph_rollout:  # a replay returns at once: time the GPU's work
-                    torch.cuda.synchronize(self.device)
-                t_collect = time.perf_counter()
-                train_logs = self._update(batch)
-                if self.update_graph is not None and self.update_graph.captured:
-                    torch.cuda.synchronize(self.device)  # a replay returns at once: the iteration ends with its GPU work
-                if self.world_size > 1 and hasattr(getattr(self.env, "base_env", self.env), "sync_distributed"):
-                    getattr(self.env, "base_env", self.env).sync_distributed()
-                self.iteration += 1
-                self.frames += batch.numel() * self.world_size
-                now = time.perf_counter()
-                if self.iteration % cfg.log_every == 0 or self.iteration >= cfg.max_iterations:
-                    logs = {k: float(v) for k, v in train_logs.items()}  # one sync per iteration
-                    logs["reward_step_mean"] = float(batch["next", "reward"].mean())
-                    if hasattr(self.env, "pop_stats"):
-                        logs.update({f"env/{k}": v for k, v in self.env.pop_stats().items()})
-                    logs["lr"] = self.lr
-                    logs["frames"] = self.frames
-                    n = batch.numel() * self.world_size  # env steps of all ranks
-                    logs["fps"] = n / max(now - t_last, 1e-9)
-                    logs["fps_collect"] = n / max(t_collect - t_last, 1e-9)
-                    logs["time_s"] = now - start
-                    if self.logger is not None:
-                        for k, v in logs.items():
-                            self.logger.log_scalar(k, v, step=self.frames)
-                    metrics.write(json.dumps({"iteration": self.iteration, **logs}) + "\n")
-                    metrics.flush()
-                    if bar is not None:
-                        bar.set_postfix(r=f"{logs['reward_step_mean']:.3f}", fps=f"{logs['fps']:.0f}")
-                    elif self.progress and self.iteration % cfg.print_every == 0:
-                        keys = {"env/success_rate": "success_rate", "env/uniform/success_rate": "uniform_success",
-                                "env/episode_length_s": "episode_length_s",
-                                "env/reward/tracking_lin_vel": "tracking_lin_vel", "env/fall_rate": "fall_rate"}
-                        extra = " ".join(f"{name}={logs[k]:.3f}" for k, name in keys.items() if k in logs)
-                        print(f"[it {self.iteration} | {self.frames:.3e} frames | {logs['time_s']:.0f}s] "
-                              f"r={logs['reward_step_mean']:.4f} fps={logs['fps']:.0f} "
-                              f"collect_fps={logs['fps_collect']:.0f} lr={logs['lr']:.1e} {extra}", flush=True)
-                t_last = now
-                if bar is not None:
-                    bar.update(1)
-                if self.iteration % cfg.save_every == 0:
-                    self.save()
-                if cfg.keep_every is not None and self.iteration % cfg.keep_every == 0:
-                    self.save(f"checkpoint_it{self.iteration:06d}.pt")
-                if on_iteration is not None:
-                    on_iteration(self, logs)
-                out_of_time = cfg.max_minutes is not None and (now - start) / 60.0 >= cfg.max_minutes
-                out_of_time |= cfg.deadline is not None and time.time() >= cfg.deadline
-                if self.iteration >= cfg.max_iterations or out_of_time:
-                    break
-        finally:
-            collector.shutdown()
-            metrics.close()
-            if bar is not None:
-                bar.close()
-        self.save()
-        return logs
