@@ -163,6 +163,10 @@ def without_speed_keys(config: dict) -> dict:
         for key in keys:
             if isinstance(out.get(group), dict):
                 out[group].pop(key, None)
+    policy = out.get("policy")
+    if isinstance(policy, dict):  # how the TCN and the GRU compute, not what
+        out["policy"] = {k: ({kk: vv for kk, vv in v.items() if (k, kk) not in (("tcn", "impl"), ("gru", "backend"))}
+                             if isinstance(v, dict) else v) for k, v in policy.items()}
     perception = out.get("perception")
     if isinstance(perception, dict):
         out["perception"] = {k: ({kk: vv for kk, vv in v.items() if kk != "compile"} if isinstance(v, dict) else v)

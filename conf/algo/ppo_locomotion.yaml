@@ -6,5 +6,5 @@ steps_per_env: 24
 lr: 1.0e-3
 kl_adaptive: true
 entropy_coeff: 0.005
-max_iterations: 800  # the shipped controller: 805 iterations, 7.9e7 frames, 7.3 min of training on an H100
+max_iterations: 800
 save_every: 50

@@ -62,8 +62,8 @@ def contact_table(geom: torch.Tensor, world: torch.Tensor, dist: torch.Tensor, n
     slots hold contacts). A contact counts when its slot is used and ``dist < 1e-3`` (the margin
     included). Sync-free: ``nacon`` stays a device scalar. The flags are plain stores of True, and
     the slots that do not count store into spare entries past the table, spread over them: adding
-    every slot into the table (as this did until the thirty-eighth session) sent the unused slots,
-    which name world 0 and geom 0, to one element, a serialised atomic add each on a GPU."""
+    every slot into the table would send the unused slots, which name world 0 and geom 0, to one
+    element, a serialised atomic add each on a GPU."""
     n = geom.shape[0]
     slots = torch.arange(n, device=geom.device)
     counts = (slots < nacon) & (dist < 1e-3)
@@ -173,7 +173,7 @@ class WarpSim:
         """Compile the kernels of the physics pipeline on several threads.
 
         Warp compiles a module when it is first launched, one after the other; the Go2's pipeline
-        needs 56 on an H100. Here each stage of the pipeline runs once on its own one-world copy
+        needs about 56 on CUDA. Here each stage of the pipeline runs once on its own one-world copy
         of the data, each stage on a thread of a pool, so that native compiles (which Warp runs
         without the GIL) can overlap. On Warp's CPU device they were measured not to, hence the
         serial default there; the gain on CUDA is not yet measured. The results of these runs are

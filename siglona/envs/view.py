@@ -8,8 +8,8 @@ step. :func:`reset_view` launches one thread per world and slice of up to ``CHUN
 threads a cloud of 1000 points, a slice's points 16 apart, so that a warp's threads write
 neighbouring points); the threads of worlds outside the mask return at
 once, so a step with a few resets costs a few worlds' work, with no host read and no
-data-dependent shape (it goes into a CUDA graph as it is). ``env.masked_reset``. With every world
-in the mask it is the step's view in one pass (``env.warp_perception``), where the compiled torch
+data-dependent shape (it goes into a CUDA graph as it is). The speed plan's ``masked_reset``. With every world
+in the mask it is the step's view in one pass (``warp_perception``), where the compiled torch
 step writes the cloud and reads it back for the count.
 """
 from __future__ import annotations

@@ -337,7 +337,7 @@ class ActorHead(nn.Module):
         self.scale = AddStateIndependentNormalScale(action_dim, scale_mapping="exp", init_value=math.log(init_std))
 
     def forward(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # float32 out under autocast (algo.amp), so that log-probabilities and PPO's ratio stay exact
+        # float32 out under autocast (the speed plan's bf16 update), so that log-probabilities and PPO's ratio stay exact
         return self.scale(self.mlp(feature).float())
 
 

@@ -17,14 +17,9 @@ whose :meth:`forward` computes only the time steps the last output depends on: w
 setting (10 steps, dilations 1, 2, 4, kernel 5) 27 of the 60 step-convolutions, 45 % of them
 (``forward_sequence`` computes every step). Each tap reads a strided slice of its input's steps
 (the steps of a block of dilation ``d`` are evenly spaced), so the gradient is a strided copy, not
-an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on every device. On the CPU it
-measured 1.7-2.4x (forward) and 1.9-2.4x (forward + backward) faster than ``gemm`` and 1.6-2.1x /
-1.9-2.4x faster than ``conv``, all at the default ``matmul_precision=high`` (four runs of
-``benchmarks/tcn_impl.py --device cpu --no-compile --batch 4096``, 2 cores). On an H200, in the
-SigLoMa bench at 8192 worlds with the graphed rollout and the opt-in compile options, it gave
-1.49x the collection and 1.19x the PPO iteration of ``gemm`` (8.53e5 against 5.71e5 and 3.74e5
-against 3.13e5 env-steps/s, one call, thirty-seventh session).
-``benchmarks/tcn_impl.py`` times all three.
+an index's scatter-add. ``"auto"`` uses it for :meth:`forward` on every device: it was the
+fastest of the three on the CPU and in the SigLoMa collection on a GPU
+(``benchmarks/tcn_impl.py`` times all three; docs/performance.md has the figures).
 
 Input ``[*B, T, F]`` (time second to last, any number of leading batch dims). :meth:`forward`
 returns the feature of the last time step ``[*B, C_last]``; :meth:`forward_sequence` returns

@@ -1,15 +1,14 @@
 """Collection replayed as one CUDA graph: ``GraphedCollector``.
 
-A SigLoMa collector step is launch-bound on a GPU: with the CUDA defaults the GPU idled 65 % of
-an env step (seventh-session profile) while the host dispatched a few hundred small kernels per
-step. ``GraphedCollector`` records one whole batch (``steps`` x [policy, ``step_and_maybe_reset``]
+A SigLoMa collector step is launch-bound on a GPU: dispatched eagerly, the GPU idles most of an
+env step while the host dispatches a few hundred small kernels per step. ``GraphedCollector`` records one whole batch (``steps`` x [policy, ``step_and_maybe_reset``]
 of a batched env, MuJoCo Warp physics included) as one CUDA graph once, and from then on each
 batch is one graph replay: the host issues one launch per batch instead of thousands.
 
 What a graph needs from the env, and how this module gets or checks it:
 
 * **No host reads in the step path.** The env's partial resets must be the sync-free ones
-  (``env.sync_free_reset=true``, see :class:`siglona.envs.batched.SyncFreeReset`; they merge a
+  (the plan's ``sync_free_reset``, see :class:`siglona.envs.batched.SyncFreeReset`; they merge a
   reset without tensordict's host-made pads). The last warm-up batch runs as the capture will
   (on its stream, the physics as kernel launches) under torch's sync debug mode, so an op that
   still waits for the GPU is named there (and a stream's first-use setup, such as cuBLAS
@@ -33,9 +32,9 @@ What a graph needs from the env, and how this module gets or checks it:
   collector keeps those tensors, and before each replay it hands in the state that eager use of
   the env or the policy rebound since the last batch (an eager step between batches: its values
   are copied into the captured tensors, and the attributes set back to them). Without that, the
-  captured tensors were freed and reused by other allocations while the graph still read and
-  wrote them: an illegal memory access in the forty-fourth session's profile, which steps the
-  env eagerly between the capture and the replays.
+  captured tensors could be freed and reused by other allocations while the graph still reads
+  and writes them (an illegal memory access when a profiler steps the env eagerly between the
+  capture and the replays).
 * **Python state.** A Python number that the step changes (a ring index kept as an ``int``) would
   be frozen at its capture value, and so would a TensorDict attribute the step replaces. The
   eager warm-up batches compare every number attribute (and which TensorDicts are held) before
@@ -166,14 +165,14 @@ def generators(roots, device_type: str = "cuda") -> list[torch.Generator]:
 
 
 def check_graphable(env, graph: bool = True) -> None:
-    """The errors of ``algo.cudagraph_rollout`` for ``env``: partial resets that read nothing on the
-    host (``env.sync_free_reset=true``), and with ``graph`` a CUDA device."""
+    """The errors of a graphed rollout for ``env``: partial resets that read nothing on the host
+    (``sync_free_reset``), and with ``graph`` a CUDA device."""
     sync_free = getattr(env, "_sync_free", None)
     if not (callable(sync_free) and sync_free()):
-        raise ValueError("algo.cudagraph_rollout needs partial resets without host reads: set "
-                         "env.sync_free_reset=true (a flat done group of a siglona env)")
+        raise ValueError("the graphed rollout (cudagraph_rollout) needs partial resets without host reads: "
+                         "an env with sync_free_reset set (a flat done group of a siglona env)")
     if graph and torch.device(env.device).type != "cuda":
-        raise ValueError(f"algo.cudagraph_rollout needs a CUDA device, the env is on {env.device}")
+        raise ValueError(f"the graphed rollout (cudagraph_rollout) needs a CUDA device, the env is on {env.device}")
 
 
 @contextlib.contextmanager
@@ -285,7 +284,7 @@ class GraphedCollector:
 
     Args:
         env: a batched TorchRL env (batch size ``[num_envs]``) on a CUDA device whose partial
-            resets read nothing on the host (``env.sync_free_reset = True``).
+            resets read nothing on the host (``sync_free_reset = True``).
         policy: a TensorDictModule-like callable that writes the action into the tensordict.
         steps: steps per world and batch (``algo.steps_per_env``).
         exploration_type: the exploration type of collection (sampled actions by default).
@@ -465,7 +464,7 @@ class GraphedCollector:
         return self.next_batch()
 
     def _give_up(self, err: Exception):
-        warn_fallback("algo.cudagraph_rollout: the rollout", "collecting eagerly", err)
+        warn_fallback("speed=auto: the CUDA graph of the rollout", "collecting eagerly", err)
         self.graph_enabled = False
 
     @property

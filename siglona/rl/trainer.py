@@ -148,8 +148,8 @@ class Trainer:
             signal.signal(signum, signal.SIG_DFL)
             os.kill(os.getpid(), signum)
         self.stop_signal = signum
-        print(f"siglona: {signal.Signals(signum).name}: ending iteration {self.iteration + 1}, then saving "
-              "a checkpoint (send it again to stop at once)", file=sys.stderr, flush=True)
+        print(f"siglona: {signal.Signals(signum).name}: finishing the iteration in flight, then saving a "
+              "checkpoint (send it again to stop at once)", file=sys.stderr, flush=True)
 
     def _catch_signals(self):
         """SIGINT and SIGTERM set ``stop_signal`` while the loop runs (main thread only)."""
@@ -164,7 +164,8 @@ class Trainer:
         returns the last logs. ``on_iteration(trainer, logs)`` is called after each iteration."""
         cfg = self.cfg
         logs: dict = {}
-        if self.iteration >= cfg.max_iterations:
+        if self.iteration >= cfg.max_iterations:  # a resume at the budget: nothing to train
+            self.save()
             return logs
         self.algo._train_mode(False)  # collection without dropout (the collector's spec probe included)
         collector = self.make_collector()
@@ -214,7 +215,7 @@ class Trainer:
                     self.save(f"checkpoint_it{self.iteration:06d}.pt")
                 if on_iteration is not None:
                     on_iteration(self, logs)
-                if last:
+                if last or self.stop_signal:
                     break
         finally:
             for s, handler in previous.items():
@@ -286,7 +287,7 @@ def check_resume(state: dict, config: dict, path) -> dict:
     if old.get("task", {}).get("name") != config["task"]["name"] or _architecture(old) != _architecture(config):
         raise ConfigError(f"resume={path}: trained as {what(old)}, this run is {what(config)}; resume a "
                           "checkpoint of the same experiment")
-    a, b = _flatten(without_speed_keys(old)), _flatten(config)
+    a, b = _flatten(without_speed_keys(old)), _flatten(without_speed_keys(config))
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
             if a.get(k) != b.get(k) and k.split(".")[0] not in RUN_KEYS}
 

@@ -1,9 +1,8 @@
-"""The PPO update replayed as one CUDA graph: ``UpdateGraph`` (``algo.cudagraph_update``).
+"""The PPO update replayed as one CUDA graph: ``UpdateGraph`` (the speed plan's ``cudagraph_update``).
 
-With the collection graphed (:mod:`siglona.rl.graphed`), the update became most of a SigLoMa
-iteration on a GPU, and it waits on the host: in the thirty-eighth session's profile (H200,
-8192 worlds) one update of 5 epochs x 4 minibatches took 206.7 ms of wall-clock time for 80.6 ms
-of kernels (39 % busy). Every minibatch is a sample from the replay buffer, the compiled loss and
+With the collection graphed (:mod:`siglona.rl.graphed`), the update is most of a SigLoMa
+iteration on a GPU, and dispatched eagerly it waits on the host: the GPU idles most of an update
+of 5 epochs x 4 minibatches while Python dispatches it. Every minibatch is a sample from the replay buffer, the compiled loss and
 its backward, the gradient clip, Adam's step and a few reductions for the logs, each dispatched
 from Python. ``UpdateGraph`` records all epochs and minibatches of one update as one CUDA graph
 once (GAE included) and from then on runs each update as one replay:
@@ -28,13 +27,10 @@ once (GAE included) and from then on runs each update as one replay:
   Any failure gives one warning that names the first error, and the updates go on eagerly with
   the same steps.
 
-On an H100 at 8192 worlds, with the graphed collection and the opt-in compile options, it made
-the update 93 % GPU busy and the PPO iteration 2.06x faster (4.69e5 env-steps/s; thirty-eighth
-session, README; GAE still ran eagerly then, through TorchRL's module).
-
-It needs the compiled loss (``algo.compile`` true or null, in torch.compile's ``default`` mode:
+It needs the compiled loss (the plan's ``compile_loss``, in torch.compile's ``default`` mode:
 the loss's CUDA graph is this one): eagerly, TorchRL's loss checks the entropy for ``inf`` on
-the host. ``algo.amp=bf16`` runs the loss under autocast without its cache of cast weights.
+the host. With the plan's ``bf16`` the loss runs under autocast without its cache of cast weights.
+docs/performance.md gives its measured effect.
 """
 
 from __future__ import annotations
@@ -58,7 +54,7 @@ class UpdateGraph:
 
     Args:
         ppo: the :class:`siglona.rl.ppo.PPO` whose steps it runs; its optimiser must hold its learning
-            rate as a tensor (``PPO`` does so with ``algo.cudagraph_update``).
+            rate as a tensor (``PPO`` does so under the plan's ``cudagraph_update``).
         graph: False runs every update eagerly with the same steps (the CPU, and the fallback).
         warmup: eager updates before the capture (>= 2: the first compiles the loss and creates
             Adam's state, the last checks for host reads on the capture's stream).
@@ -169,12 +165,12 @@ class UpdateGraph:
         have = set(batch.keys(True, True))
         missing = [k for k in self._keys if k not in have]
         if missing:
-            raise KeyError(f"algo.cudagraph_update: the batch lacks {sorted(map(str, missing))}, which the update reads")
+            raise KeyError(f"the update graph: the batch lacks {sorted(map(str, missing))}, which the update reads")
         return batch.select(*self._keys)
 
     def _copy_in(self, batch: TensorDictBase):
         if batch.shape != self._static.shape:
-            raise RuntimeError(f"algo.cudagraph_update: the batch size changed since the capture "
+            raise RuntimeError(f"the update graph: the batch size changed since the capture "
                                f"({tuple(batch.shape)} against {tuple(self._static.shape)})")
         self._static.update_(self._inputs(batch))
 
@@ -214,7 +210,7 @@ class UpdateGraph:
         return self._sums, count, self._static
 
     def _give_up(self, err: Exception):
-        warn_fallback("algo.cudagraph_update: the update", "updating eagerly", err)
+        warn_fallback("speed=auto: the CUDA graph of the update", "updating eagerly", err)
         self.graph_enabled = False
         self._graph = self._static = self._sums = None
 

@@ -92,8 +92,8 @@ def rotate_vectors(T_or_R: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
     """Applies the rotation part of ``[..., 4, 4]`` or ``[..., 3, 3]`` to ``vectors [..., M, 3]``.
 
     Written as three broadcast multiply-adds, not ``vectors @ R.T``: a batched product with an
-    inner size of 3 runs as a cuBLAS batched GEMM whose tiles are mostly empty (at 8192 worlds
-    of 1000-point clouds such GEMMs were the largest kernels of the collection step on an H200), while
+    inner size of 3 runs as a cuBLAS batched GEMM whose tiles are mostly empty (with
+    thousands of 1000-point clouds such GEMMs are the largest kernels of a collection step), while
     the elementwise form is one memory-bound kernel that ``torch.compile`` fuses with its
     neighbours.
     """

@@ -38,10 +38,8 @@ def visible_weight(p: wp.vec3, n: wp.vec3, fx: float, fy: float, cx: float, cy: 
 
 
 # Points a thread adds up by default: a launch of rows x ceil(P / CHUNK) threads. 64 (16 threads a
-# cloud of 1000 points) after benchmarks/perception_kernels.py on one H100 at 8192 clouds
-# (forty-fourth session): the moments at 16 threads a cloud took 0.343 ms a call, at 32 0.380 ms
-# (0.405 ms for this kernel at CHUNK = 32), at 8 and 64 0.400 and 0.438 ms; the view 0.259 ms at
-# 16, 0.276-0.305 ms at the others (0.289 ms for reset_view at CHUNK = 32).
+# cloud of 1000 points) was the fastest of 8, 16, 32 and 64 threads a cloud for both the moments
+# and the view at 8192 clouds on a GPU (benchmarks/perception_kernels.py --threads 8 16 32 64).
 CHUNK = 64
 
 

@@ -86,7 +86,7 @@ def weighted_sigma_points(points: torch.Tensor, weights: torch.Tensor, count: to
     d = p - mu.unsqueeze(-2)
     # sum_i w_i d_i d_i^T as a broadcast product and a sum, not (w d)^T @ d: that batched GEMM
     # (3x3 out, an inner size of N) is a cuBLAS call torch.compile cannot fuse, and it was
-    # among the largest kernels of the collection step at 8192 worlds on an H200
+    # among the largest kernels of the collection step on a GPU
     wd = wn.unsqueeze(-1) * d
     cov = (wd.unsqueeze(-1) * d.unsqueeze(-2)).sum(-3)  # [*B, 3, 3]
     return sigma_points_from_moments(mu, cov, count, alpha, min_visible, min_spread)
