@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from siglona.checkpoint import CheckpointError
 from siglona.envs.controller import load_controller, shipped_controller_path
 from siglona.envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
 
@@ -14,8 +15,12 @@ def test_bad_controller_files_fail_clearly(tmp_path):
         load_controller(tmp_path / "nope.pt")
     bad = tmp_path / "bad.pt"
     torch.save({"hello": 1}, bad)
-    with pytest.raises(ValueError, match="bad.pt"):
+    with pytest.raises(CheckpointError, match=r"bad.pt is a dict with keys \['hello'\], expected a low-level "):
         load_controller(bad)
+    torch.save({"format": "siglona-controller/1", "actor": {"w": torch.randn(100, 100)}}, tmp_path / "full.pt")
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "full.pt").read_bytes()[:20000])
+    with pytest.raises(CheckpointError, match="cut.pt is not a siglona checkpoint .*truncated"):
+        load_controller(tmp_path / "cut.pt")
     if not shipped_controller_path().is_file():
         import os
 

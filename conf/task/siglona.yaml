@@ -7,7 +7,7 @@ stagger_start: true      # first episode of each world: random length, not count
 action_clip: [0.5, 0.5, 0.5, 0.5235987755982988]  # v_x, v_y, w_z, pitch (pi/6)
 action_bound_scale: 1.5   # the policy's bounded distribution spans 1.5 x the clip (r_limit)
 base: go2                 # the simulated Go2 under the learned low-level controller
-controller: default       # shipped siglona/assets/go2_controller.pt, else outputs/controllers/go2_controller.pt; or a path (TorchScript too)
+controller: default       # the shipped siglona/assets/go2_controller.pt, or a path (a trained RUN_DIR/controller.pt, or where `python -m siglona.envs.controller promote` put it)
 controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
 compile: null             # torch.compile the task's torch code after the physics of each step; null: on for CUDA

@@ -1,7 +1,8 @@
 """Legged bases that follow the SigLoMa policy's commands [v_x, v_y, w_z, pitch] at 50 Hz.
 
 * :class:`ControlledGo2` (the default of every experiment): the simulated Go2 on MuJoCo Warp
-  driven by a learned low-level controller (siglona's own, or a TorchScript file).
+  driven by a learned low-level controller (siglona's own, or a TorchScript file under
+  ``task.controller_format=torchscript``; see :func:`siglona.envs.controller.load_controller`).
 * :class:`IdealTracker`: a first-order kinematic tracker of the commands, with no physics. It
   exists for fast unit tests of the task logic and is never a default.
 

@@ -1,26 +1,40 @@
-"""The low-level controller: saving the one ``train.py task=locomotion`` trains, and loading it
-(or a TorchScript file, such as the SigLoMa authors') to drive the Go2 at 50 Hz.
+"""The low-level controller: saving the one ``train.py task=locomotion`` trains, promoting it, and
+loading it (or, when asked for explicitly, a TorchScript module such as the SigLoMa authors') to
+drive the Go2 at 50 Hz.
 
 A siglona controller file is a plain dict that loads with ``torch.load(weights_only=True)``:
 ``{"format": "siglona-controller/1", "policy": <policy config>, "actor": <state dict>,
 "obs_size": int, "proprio": <ProprioConfig fields>, "action_scale": float, "commit": str, ...}``.
 The observation layout is :class:`siglona.envs.go2.ProprioHistory`'s.
+
+A TorchScript file is code: ``torch.jit.load`` runs the methods stored in it (a class's
+``__setstate__`` runs while the file loads). So it loads only under
+``controller_format="torchscript"`` (``task.controller_format``), never by what the file contains.
+
+``task.controller=default`` is the controller shipped in the package. A locomotion run writes
+``RUN_DIR/controller.pt``; ``python -m siglona.envs.controller promote RUN_DIR/controller.pt
+[--to PATH]`` checks it and copies it to ``PATH`` (default ``outputs/controllers/go2_controller.pt``),
+which a run then uses with ``task.controller=PATH``.
 """
 
 from __future__ import annotations
 
-import zipfile
+import argparse
+import os
+import shutil
 from importlib import resources
 from pathlib import Path
 
 import torch
 
+from ..checkpoint import CONTROLLER_FORMAT, CheckpointError, expect_kind, is_torchscript, load_checkpoint
 from ..config import to_container
 
-FORMAT = "siglona-controller/1"
+FORMAT = CONTROLLER_FORMAT
 DEFAULT_CONTROLLER = "go2_controller.pt"
+CONTROLLER_FORMATS = ("checkpoint", "torchscript")  # task.controller_format
 
-
+# Where ``promote`` copies a trained controller by default (relative to the working directory).
 TRAINED_CONTROLLER = Path("outputs") / "controllers" / DEFAULT_CONTROLLER
 
 
@@ -30,11 +44,14 @@ def shipped_controller_path() -> Path:
 
 
 def default_controller_path() -> Path:
-    """The controller ``task.controller=default`` means: the one shipped in the package if there
-    is one, else the last one ``python train.py task=locomotion`` wrote in this directory
-    (``outputs/controllers/go2_controller.pt``)."""
-    shipped = shipped_controller_path()
-    return shipped if shipped.is_file() else Path.cwd() / TRAINED_CONTROLLER
+    """The controller ``task.controller=default`` means: the one shipped in the package, whatever
+    the working directory holds (a trained controller is used only when named by its path)."""
+    return shipped_controller_path()
+
+
+def resolve_controller_path(path: str | Path | None) -> Path:
+    """The file that ``task.controller=path`` names (None, "" and "default": the shipped one)."""
+    return default_controller_path() if path in (None, "", "default") else Path(path)
 
 
 def save_controller(path, parts, cfg, commit: str, iteration: int, frames: int):
@@ -56,15 +73,6 @@ def save_controller(path, parts, cfg, commit: str, iteration: int, frames: int):
     from siglona.checkpoint import save_checkpoint
 
     save_checkpoint(path, state)
-
-
-def _is_torchscript(path: Path) -> bool:
-    try:
-        with zipfile.ZipFile(path) as zf:
-            names = zf.namelist()
-    except zipfile.BadZipFile:
-        return False
-    return any(n.endswith("constants.pkl") for n in names) and any("/code/" in n for n in names)
 
 
 class LowLevelController(torch.nn.Module):
@@ -91,24 +99,50 @@ class LowLevelController(torch.nn.Module):
         return self.meta.get("proprio", {})
 
 
-def load_controller(path: str | Path | None = None, device="cpu", obs_size: int | None = None) -> LowLevelController:
-    """Load a siglona controller file or a TorchScript module (``obs_size`` must then be given
-    unless the module's metadata says it)."""
+_OPT_IN = ("task.controller_format=torchscript (python -m siglona.eval.tracking: --controller-format "
+           "torchscript)")
+
+
+def check_controller_format(controller_format: str) -> str:
+    """``controller_format`` when it is one of :data:`CONTROLLER_FORMATS`, else a ValueError."""
+    if controller_format not in CONTROLLER_FORMATS:
+        raise ValueError(f"task.controller_format must be one of {', '.join(CONTROLLER_FORMATS)}, "
+                         f"got {controller_format!r}")
+    return controller_format
+
+
+def load_controller(path: str | Path | None = None, device="cpu", obs_size: int | None = None,
+                    controller_format: str = "checkpoint") -> LowLevelController:
+    """Load the controller at ``path`` (None or "default": the shipped one).
+
+    ``controller_format``: ``"checkpoint"`` (default) loads siglona controller files only, with
+    ``torch.load(weights_only=True)``, and refuses a TorchScript file unread; ``"torchscript"``
+    also loads TorchScript modules with ``torch.jit.load``, which runs code stored in the file,
+    so it is for files from a trusted source, asked for by the caller's own config
+    (``task.controller_format``), never by a config read from a checkpoint. A TorchScript
+    module needs ``obs_size``, its input width.
+    """
+    check_controller_format(controller_format)
     default = path in (None, "", "default")
-    path = default_controller_path() if default else Path(path)
+    path = resolve_controller_path(path)
     if not path.is_file():
-        hint = (f" (no controller is shipped in {shipped_controller_path()}: train one with "
-                f"`python train.py task=locomotion`, or pass task.controller=PATH)") if default else ""
+        hint = (f" (no controller is shipped in {shipped_controller_path()}: train one with `python train.py "
+                f"task=locomotion`, then pass task.controller=RUN_DIR/controller.pt, or promote it with "
+                f"`python -m siglona.envs.controller promote RUN_DIR/controller.pt`)") if default else ""
         raise FileNotFoundError(f"controller file {path} does not exist{hint}")
-    if _is_torchscript(path):
+    if is_torchscript(path):
+        if controller_format != "torchscript":
+            raise CheckpointError(
+                f"{path} is a TorchScript module, which siglona loads only when asked: torch.jit.load runs "
+                f"the code stored in the file while it loads. If you trust where the file came from, pass "
+                f"{_OPT_IN}")
+        if obs_size is None:
+            raise ValueError(f"{path} is a TorchScript module: pass its input width (task.controller_obs_size; "
+                             "tracking: --obs-size)")
         module = torch.jit.load(str(path), map_location=device)
         module.eval()
-        if obs_size is None:
-            raise ValueError(f"{path} is a TorchScript module: pass obs_size (its input width)")
         return LowLevelController(module, obs_size, {"format": "torchscript", "path": str(path)}).to(device)
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise ValueError(f"{path} is neither a TorchScript module nor a {FORMAT} file")
+    state = expect_kind(load_checkpoint(path, map_location="cpu"), "controller", path)
     from torchrl.data import Composite, Unbounded
 
     from ..modules import build_policy, export_actor
@@ -121,3 +155,49 @@ def load_controller(path: str | Path | None = None, device="cpu", obs_size: int 
     meta = {k: v for k, v in state.items() if k != "actor"}
     meta["path"] = str(path)
     return LowLevelController(module, n, meta).to(device)
+
+
+def promote_controller(src: str | Path, to: str | Path | None = None) -> Path:
+    """Check that ``src`` is a siglona controller file that loads and runs (a TorchScript file is
+    refused), then copy it atomically to ``to`` (default :data:`TRAINED_CONTROLLER` in the working
+    directory); returns the destination, which a run uses as ``task.controller=<destination>``."""
+    src = Path(src)
+    ctrl = load_controller(src)
+    out = ctrl(torch.zeros(1, ctrl.obs_size))
+    if out.shape != (1, 12) or not bool(torch.isfinite(out).all()):
+        raise ValueError(f"{src}: on a zero observation the controller gives {out.tolist()}, "
+                         "expected 12 finite joint actions")
+    dest = Path(to) if to is not None else Path.cwd() / TRAINED_CONTROLLER
+    if dest.resolve() == src.resolve():
+        return dest
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_suffix(dest.suffix + ".tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dest)
+    return dest
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m siglona.envs.controller",
+                                 description="Low-level controller files.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    pr = sub.add_parser("promote", help="check a trained controller and copy it where runs can name it",
+                        description="Check RUN_DIR/controller.pt of `python train.py task=locomotion` (it loads "
+                                    "weights-only and gives 12 finite actions) and copy it to --to; a run then "
+                                    "uses it with task.controller=<that path> (task.controller=default stays the "
+                                    "shipped controller).")
+    pr.add_argument("controller", help="the controller file, e.g. outputs/<date>/<time>_locomotion/controller.pt")
+    pr.add_argument("--to", default=None, help=f"destination (default: {TRAINED_CONTROLLER})")
+    args = ap.parse_args(argv)
+    if args.command == "promote":
+        try:
+            dest = promote_controller(args.controller, args.to)
+        except (FileNotFoundError, ValueError) as err:  # CheckpointError is a ValueError
+            raise SystemExit(f"promote: {err}") from None
+        meta = load_checkpoint(dest, map_location="cpu")
+        print(f"{args.controller} -> {dest} (commit {meta.get('commit')}, iteration {meta.get('iteration')}, "
+              f"{meta.get('frames')} frames)\nuse it with: task.controller={dest}")
+
+
+if __name__ == "__main__":
+    main()

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 import torch
 
-from siglona.envs.controller import load_controller
+from siglona.envs.controller import CONTROLLER_FORMATS, load_controller
 from siglona.envs.go2 import ProprioConfig
 from siglona.envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
 from siglona.envs.robot import RobotConfig, build_go2_model
@@ -142,6 +142,10 @@ def mujoco_c_tracking(controller, episodes: int, seconds: float, settle: float, 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--controller", default=None, help="controller file (default: the shipped one)")
+    ap.add_argument("--controller-format", default="checkpoint", choices=CONTROLLER_FORMATS,
+                    help="torchscript: also load a TorchScript module (runs the file's code at load; "
+                         "for trusted files only; needs --obs-size)")
+    ap.add_argument("--obs-size", type=int, default=None, help="input width of a TorchScript controller")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -150,7 +154,8 @@ def main(argv=None):
     ap.add_argument("--zero-prob", type=float, default=0.1, help="share of stand-still episodes")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    ctrl = load_controller(args.controller, device=args.device)
+    ctrl = load_controller(args.controller, device=args.device, obs_size=args.obs_size,
+                           controller_format=args.controller_format)
     out = {"device": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
            "controller": ctrl.meta.get("path"), "commit": ctrl.meta.get("commit")}
     out["warp"] = warp_tracking(ctrl, args.episodes, args.seconds, args.settle, args.device, zero_prob=args.zero_prob)
