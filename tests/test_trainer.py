@@ -108,13 +108,16 @@ SIGLONA = {"run_name": "siglona", "task": {"name": "siglona", "episode_s": 6.0},
 
 def test_resume_refuses_a_checkpoint_of_another_experiment_naming_both():
     enc_mlp = {**SIGLONA, "run_name": "enc_mlp", "policy": {**SIGLONA["policy"], "encoder": "mlp"}}
-    with pytest.raises(ConfigError, match=r"trained as enc_mlp \(task=siglona, policy.encoder=mlp\), this run is "
-                                          r"siglona \(task=siglona, policy.encoder=tcn\)"):
+    with pytest.raises(ValueError, match=r"a.pt was trained as enc_mlp \(policy.encoder=mlp\), this run is "
+                                         r"siglona \(policy.encoder=tcn\)"):
         check_resume(_stored(enc_mlp), SIGLONA, "a.pt")
     loco = {**SIGLONA, "run_name": "locomotion", "task": {"name": "locomotion"}}
-    with pytest.raises(ConfigError, match="trained as locomotion"):
+    with pytest.raises(ValueError, match=r"trained as locomotion \(task.name=locomotion\)"):
         check_resume(_stored(loco), SIGLONA, "a.pt")
-    with pytest.raises(ConfigError, match="not a checkpoint of a siglona training run"):
+    wider = {**SIGLONA, "policy": {**SIGLONA["policy"], "actor_hidden": [256, 128]}}
+    with pytest.raises(ConfigError, match=r"another architecture \(policy.actor_hidden: \[256, 128\] there"):
+        check_resume(_stored(wider), SIGLONA, "a.pt")
+    with pytest.raises(ValueError, match="a.pt"):
         check_resume({"weights": torch.zeros(2)}, SIGLONA, "a.pt")
 
 
@@ -141,7 +144,7 @@ def test_train_checks_the_resumed_checkpoint_before_writing_the_run_directory(tm
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     (run_dir / "config.json").write_text('{"keep": true}')
-    with pytest.raises(ConfigError, match="trained as enc_mlp"):
+    with pytest.raises(ValueError, match="trained as enc_mlp"):
         train(cfg, run_dir)
     assert (run_dir / "config.json").read_text() == '{"keep": true}'
     assert sorted(p.name for p in run_dir.iterdir()) == ["config.json"]

@@ -8,6 +8,7 @@ action_clip: [0.5, 0.5, 0.5, 0.5235987755982988]  # v_x, v_y, w_z, pitch (pi/6)
 action_bound_scale: 1.5   # the policy's bounded distribution spans 1.5 x the clip (r_limit)
 base: go2                 # the simulated Go2 under the learned low-level controller
 controller: default       # the shipped siglona/assets/go2_controller.pt, or a path (a trained RUN_DIR/controller.pt, or where `python -m siglona.envs.controller promote` put it)
+controller_format: checkpoint # torchscript: TorchScript modules too (they run the file's code while loading: trusted files only)
 controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
 reset_forward: false      # MuJoCo's forward pass after a reset: not needed (the reset observation reads only qpos / qvel; the next step recomputes the rest; same rollout); true for terms that read xpos, contacts or sensors of a reset world

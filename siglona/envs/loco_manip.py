@@ -98,7 +98,10 @@ class LocoManipConfig:
     action_clip: tuple[float, float, float, float] = (0.5, 0.5, 0.5, math.pi / 6)
     action_bound_scale: float = 1.5
     base: str = "go2"               # go2 (simulated, default) | ideal (unit tests only)
-    controller: str = "default"     # a controller file; "default": see controller.default_controller_path
+    controller: str = "default"     # a controller file; "default": the shipped one (controller.default_controller_path)
+    # checkpoint: siglona controller files only (weights-only load); torchscript: TorchScript
+    # modules too, whose code runs while they load (trusted files only; controller.load_controller)
+    controller_format: str = "checkpoint"
     controller_obs_size: int | None = None  # input width of a TorchScript controller
     min_gravity_z: float = -0.5
     # The env's parts in the form of the speed plan (siglona.speed; make_siglona_env sets them):
@@ -152,6 +155,8 @@ class LocoManipConfig:
             raise ValueError(f"task.success_end must be truncate or terminate, got {self.success_end!r}")
         if self.base not in ("go2", "ideal"):
             raise ValueError(f"task.base must be go2 or ideal, got {self.base!r}")
+        if self.controller_format not in ("checkpoint", "torchscript"):
+            raise ValueError(f"task.controller_format must be checkpoint or torchscript, got {self.controller_format!r}")
         if self.reset_forward not in (True, False):
             raise ValueError(f"task.reset_forward must be true or false, got {self.reset_forward!r}")
 
@@ -193,7 +198,8 @@ class LocoManipEnv(BatchedEnv):
             if controller is None:
                 from .controller import load_controller
 
-                controller = load_controller(cfg.controller, device=dev, obs_size=cfg.controller_obs_size)
+                controller = load_controller(cfg.controller, device=dev, obs_size=cfg.controller_obs_size,
+                                             controller_format=cfg.controller_format)
             self.base = ControlledGo2(cfg.robot, cfg.sim, cfg.randomization, controller, cfg.min_gravity_z,
                                       reset_forward=cfg.reset_forward)
             self.dt = self.base.dt

@@ -23,7 +23,7 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
-from siglona.checkpoint import load_checkpoint, save_checkpoint
+from siglona.checkpoint import check_policy_checkpoint, load_checkpoint, save_checkpoint, stored_config
 from siglona.config import ConfigError, from_dict, to_container
 from siglona.envs.pipeline import make_env
 from siglona.rl.ppo import PPO, PPOConfig
@@ -269,24 +269,17 @@ RUN_KEYS = ("resume", "run_name", "commit", "world_size")  # differ between runs
 
 
 def check_resume(state: dict, config: dict, path) -> dict:
-    """The checkpoint ``state`` of ``path`` against this run's resolved ``config``: the same task and
-    the same policy architecture, or one error that names both; returns the other config values
-    this run changes, as {key: (checkpoint's, this run's)}."""
-    meta = state.get("meta", {}) if isinstance(state, dict) else {}
-    try:
-        old = json.loads(meta.get("config", "{}"))
-    except (TypeError, json.JSONDecodeError):
-        old = {}
-    if not old or "actor" not in state:
-        raise ConfigError(f"resume={path}: not a checkpoint of a siglona training run (no actor or no stored config)")
-
-    def what(c):
-        return f"{c.get('run_name', '?')} (task={c.get('task', {}).get('name')}, policy.encoder=" \
-               f"{c.get('policy', {}).get('encoder')})"
-
-    if old.get("task", {}).get("name") != config["task"]["name"] or _architecture(old) != _architecture(config):
-        raise ConfigError(f"resume={path}: trained as {what(old)}, this run is {what(config)}; resume a "
-                          "checkpoint of the same experiment")
+    """The checkpoint ``state`` of ``path`` against this run's resolved ``config``: a policy of the
+    same task, encoder and architecture, or one error that names both; returns the other config
+    values this run changes, as {key: (checkpoint's, this run's)}."""
+    check_policy_checkpoint(state, path, task=config["task"]["name"], encoder=config["policy"].get("encoder"),
+                            run_name=config.get("run_name"))
+    old = stored_config(state)
+    if _architecture(old) != _architecture(config):
+        a, b = _flatten(_architecture(old)), _flatten(_architecture(config))
+        diff = ", ".join(f"policy.{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(set(a) | set(b))
+                         if a.get(k) != b.get(k))
+        raise ConfigError(f"resume={path}: its policy has another architecture ({diff})")
     a, b = _flatten(without_speed_keys(old)), _flatten(without_speed_keys(config))
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
             if a.get(k) != b.get(k) and k.split(".")[0] not in RUN_KEYS}
@@ -430,6 +423,8 @@ def train(cfg, run_dir: str | Path):
 
         save_controller(run_dir / "controller.pt", parts, cfg, commit=resolved["commit"],
                         iteration=trainer.iteration, frames=trainer.frames)
+        print(f"controller: {run_dir / 'controller.pt'} (use it with task.controller=<that path>, or "
+              f"python -m siglona.envs.controller promote {run_dir / 'controller.pt'})", flush=True)
     if world > 1:
         close_distributed()
     _exit_on(trainer.stop_signal)
