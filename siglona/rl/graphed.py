@@ -50,14 +50,12 @@ from __future__ import annotations
 
 import contextlib
 import numbers
-import traceback
-import warnings
 
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from siglona.hostsync import where
+from siglona.rl.capture import CapturedGraph, sync_debug, warn_fallback
 
 __all__ = ["GraphedCollector", "check_graphable", "tensor_state", "python_state", "Identity", "generators",
            "sync_debug", "warn_fallback"]
@@ -175,60 +173,6 @@ def check_graphable(env, graph: bool = True) -> None:
         raise ValueError(f"the graphed rollout (cudagraph_rollout) needs a CUDA device, the env is on {env.device}")
 
 
-@contextlib.contextmanager
-def sync_debug(device):
-    """Torch's sync debug mode (``"warn"``) on a CUDA ``device`` inside: yields a list that gets,
-    for every op that waits for the GPU, the innermost Python frames that ran it (outside torch's
-    own package: tensordict's and torchrl's frames are shown, wherever they are installed);
-    other warnings are passed on at the end. On other devices only the listing (nothing warns)."""
-    syncs, others = [], []
-
-    def shown(message, category, filename, lineno, file=None, line=None):
-        if "called a synchronizing CUDA operation" in str(message):  # not the mode's own notice
-            # the rollout's own lines in this module stay: they say which call of it waited
-            syncs.append(where(traceback.extract_stack()[:-1], 5, drop=("/warnings.py", "/contextlib.py")))
-        else:
-            others.append((message, category, filename, lineno))
-
-    cuda = torch.device(device).type == "cuda"
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        warnings.showwarning = shown
-        mode = torch.cuda.get_sync_debug_mode() if cuda else None
-        if cuda:
-            torch.cuda.set_sync_debug_mode("warn")
-        try:
-            yield syncs
-        finally:
-            if cuda:
-                torch.cuda.set_sync_debug_mode(mode)
-    for message, category, filename, lineno in others:
-        warnings.warn_explicit(message, category, filename, lineno)
-
-
-def warn_fallback(what: str, then: str, err: Exception) -> None:
-    """One warning that ``what`` cannot be replayed as a CUDA graph, naming the error that started
-    ``err``'s chain (a failed capture raises several) and what happens instead (``then``)."""
-    first, seen = err, {id(err)}
-    while (nxt := first.__cause__ or first.__context__) is not None and id(nxt) not in seen:
-        first = nxt
-        seen.add(id(nxt))
-    last = "" if first is err else f"; then {type(err).__name__}: {str(err)[:200]}"
-    warnings.warn(f"{what} cannot be replayed as a CUDA graph ({type(first).__name__}: {str(first)[:900]}{last}); "
-                  f"{then}", stacklevel=3)
-
-
-def _release_generators(gens):
-    """Generators out of a capture that ended in an error: torch's ``capture_end`` raises before it
-    tells them the capture is over, and a generator that still counts as capturing refuses every
-    eager draw. Each gets a fresh state of the same seed and offset."""
-    for gen in gens:
-        try:
-            gen.graphsafe_set_state(gen.clone_state())
-        except Exception:  # noqa: BLE001 - a torch without graph-safe states: nothing to do here
-            pass
-
-
 def _get(owner, key):
     return owner[key] if isinstance(owner, (dict, list)) else getattr(owner, key)
 
@@ -278,7 +222,7 @@ class _StateHandOver:
                 _set(owner, key, before)
 
 
-class GraphedCollector:
+class GraphedCollector(CapturedGraph):
     """Batches of ``steps`` steps of every world of ``env`` under ``policy``, replayed as one CUDA
     graph (module docstring).
 
@@ -300,21 +244,15 @@ class GraphedCollector:
     def __init__(self, env, policy, steps: int, exploration_type=None, graph: bool = True, warmup: int = 2):
         from torchrl.envs.utils import ExplorationType
 
+        super().__init__(env.device, graph, warmup, "speed=auto: the CUDA graph of the rollout", "collecting eagerly")
         self.env, self.policy, self.steps = env, policy, int(steps)
         if self.steps <= 0:
             raise ValueError(f"steps must be a positive integer, got {steps}")
-        if int(warmup) < 2:
-            raise ValueError(f"warmup must be >= 2 (the first eager batch allocates the state, the second "
-                             f"checks that no Python number changes), got {warmup}")
         check_graphable(env, graph)
-        self.device = torch.device(env.device)
         self.exploration_type = ExplorationType.RANDOM if exploration_type is None else exploration_type
-        self.graph_enabled, self.warmup = bool(graph), int(warmup)
         self._roots = [("env", env), ("policy", policy)]
         self._carrier: TensorDictBase | None = None
-        self._graph = None
         self._state: _StateHandOver | None = None  # the tensors the graph reads and writes as state
-        self._side = None  # the stream of the last warm-up batch and of the capture
         self._batch: TensorDictBase | None = None
         self.batches = 0
 
@@ -381,41 +319,19 @@ class GraphedCollector:
         from siglona.envs.sim import WarpSim
 
         sims = self.sims()
-        gens = generators(self._roots, "cuda")
-        g = torch.cuda.CUDAGraph()
-        if gens:
-            register = getattr(g, "register_generator_state", None)
-            if register is None:
-                raise RuntimeError(f"this torch ({torch.__version__}) cannot register the env's own "
-                                   "generators with a CUDA graph")
-            for gen in gens:
-                register(gen)
         hand = _StateHandOver(self._roots)
-        side = self._side_stream()
-        current = torch.cuda.current_stream(self.device)
-        side.wait_stream(current)
-        try:
-            with self._contexts(), torch.cuda.graph(g, stream=side, capture_error_mode="thread_local"):
-                with WarpSim.external_capture(sims):
-                    batch, nxt = self._rollout(self._carrier)
-                    self._hand_over(nxt)
-                    hand.restore()
-        except BaseException:
-            # what a failed capture leaves: torch.cuda.graph does not leave its stream when its
-            # capture_end raises, the generators may still count as capturing, and the state
-            # attributes hold tensors that were never computed
-            torch.cuda.set_stream(current)
-            hand.rebind()
-            index = self.device.index if self.device.index is not None else torch.cuda.current_device()
-            _release_generators([*gens, torch.cuda.default_generators[index]])
-            raise
-        current.wait_stream(side)
-        self._graph, self._batch, self._state = g, batch, hand
 
-    def _side_stream(self):
-        if self._side is None:
-            self._side = torch.cuda.Stream(self.device)
-        return self._side
+        def body():
+            with self._contexts(), WarpSim.external_capture(sims):
+                batch, nxt = self._rollout(self._carrier)
+                self._hand_over(nxt)
+                hand.restore()
+            return batch
+
+        # what a failed capture leaves in the state attributes: tensors that were never computed
+        self._graph, self._batch = self._capture_graph(body, generators(self._roots, "cuda"), "thread_local",
+                                                       undo=hand.rebind)
+        self._state = hand
 
     def _last_warm_up(self) -> tuple[TensorDictBase, list[str]]:
         """The last eager batch as the capture will run it: on the capture's stream, the physics
@@ -426,12 +342,7 @@ class GraphedCollector:
         capture) is found here: returns the batch and where such ops were."""
         from siglona.envs.sim import WarpSim
 
-        side, current = self._side_stream(), torch.cuda.current_stream(self.device)
-        side.wait_stream(current)
-        with sync_debug(self.device) as syncs, torch.cuda.stream(side), WarpSim.kernel_launches(self.sims()):
-            batch = self.rollout_eager()
-        current.wait_stream(side)
-        return batch, list(dict.fromkeys(syncs))
+        return self._on_side_stream(self.rollout_eager, WarpSim.kernel_launches(self.sims()))
 
     def next_batch(self) -> TensorDictBase:
         """The next batch: eager for the warm-up, then captured once and replayed."""
@@ -449,10 +360,9 @@ class GraphedCollector:
             try:
                 if self.batches > 1:
                     self._check_numbers(before)
-                if syncs:
-                    more = f"; {len(syncs) - 1} more: {'; '.join(syncs[1:])}" if len(syncs) > 1 else ""
-                    raise RuntimeError(f"ops of the rollout wait for the GPU (torch's sync debug mode), "
-                                       f"at {syncs[0]}{more}"[:900])
+                err = self._sync_error(syncs, "rollout")
+                if err is not None:
+                    raise err
             except RuntimeError as err:
                 self._give_up(err)
             return batch
@@ -463,18 +373,12 @@ class GraphedCollector:
             return self.rollout_eager()
         return self.next_batch()
 
-    def _give_up(self, err: Exception):
-        warn_fallback("speed=auto: the CUDA graph of the rollout", "collecting eagerly", err)
-        self.graph_enabled = False
-
-    @property
-    def captured(self) -> bool:
-        """Whether the batches are graph replays (False during the warm-up and after a fallback)."""
-        return self._graph is not None
+    def _drop(self) -> None:
+        self._graph = self._batch = self._state = None
 
     def __iter__(self):
         while True:
             yield self.next_batch()
 
     def shutdown(self):
-        self._graph = self._batch = self._state = None
+        self._drop()

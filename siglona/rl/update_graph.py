@@ -38,7 +38,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from siglona.rl.graphed import _release_generators, sync_debug, warn_fallback
+from siglona.rl.capture import CapturedGraph
 
 __all__ = ["UpdateGraph", "permutations"]
 
@@ -49,7 +49,7 @@ def permutations(epochs: int, n: int, device) -> torch.Tensor:
     return torch.rand(epochs, n, dtype=torch.float64, device=device).argsort(dim=1)
 
 
-class UpdateGraph:
+class UpdateGraph(CapturedGraph):
     """One PPO update (GAE, then epochs x minibatches) as one CUDA graph (module docstring).
 
     Args:
@@ -61,18 +61,12 @@ class UpdateGraph:
     """
 
     def __init__(self, ppo, graph: bool = True, warmup: int = 2):
-        if int(warmup) < 2:
-            raise ValueError(f"warmup must be >= 2 (the first eager update compiles and creates Adam's state, "
-                             f"the second checks for host reads), got {warmup}")
+        super().__init__(ppo.device, bool(graph) and torch.device(ppo.device).type == "cuda", warmup,
+                         "speed=auto: the CUDA graph of the update", "updating eagerly")
         self.ppo = ppo
-        self.device = torch.device(ppo.device)
-        self.graph_enabled = bool(graph) and self.device.type == "cuda"
-        self.warmup = int(warmup)
         self.updates = 0
-        self._graph = None
         self._static: TensorDictBase | None = None
         self._sums: dict[str, torch.Tensor] | None = None
-        self._side = None
         self._keys: list | None = None  # input_keys(), once
         self.last_permutations: torch.Tensor | None = None  # the minibatch order of the last update
 
@@ -123,41 +117,20 @@ class UpdateGraph:
         return sums
 
     # -- the graph ----------------------------------------------------------------------------
-    def _side_stream(self):
-        if self._side is None:
-            self._side = torch.cuda.Stream(self.device)
-        return self._side
-
-    def _last_warm_up(self, batch: TensorDictBase):
-        side, current = self._side_stream(), torch.cuda.current_stream(self.device)
-        side.wait_stream(current)
-        with sync_debug(self.device) as syncs, torch.cuda.stream(side):
-            sums = self._eager(batch)
-        current.wait_stream(side)
-        return sums, list(dict.fromkeys(syncs))
-
     def _capturable(self, on: bool):
         for group in self.ppo.optim.param_groups:
             group["capturable"] = on
 
     def _capture(self, batch: TensorDictBase):
         self._static = self._inputs(batch).clone()
-        g = torch.cuda.CUDAGraph()
-        side, current = self._side_stream(), torch.cuda.current_stream(self.device)
-        side.wait_stream(current)
         self._capturable(True)  # Adam refuses a capture otherwise; its fused step is the same
-        try:
-            with torch.cuda.graph(g, stream=side):
-                sums, perms = self.steps(self._static)
-        except BaseException:
-            torch.cuda.set_stream(current)  # torch.cuda.graph does not leave it when capture_end raises
+
+        def undo():
             self._capturable(False)
-            index = self.device.index if self.device.index is not None else torch.cuda.current_device()
-            _release_generators([torch.cuda.default_generators[index]])
             self.ppo.optim.zero_grad(set_to_none=True)  # gradients of a capture were never computed
-            raise
-        current.wait_stream(side)
-        self._graph, self._sums, self.last_permutations = g, sums, perms
+
+        self._graph, (self._sums, self.last_permutations) = self._capture_graph(lambda: self.steps(self._static),
+                                                                                undo=undo)
 
     def _inputs(self, batch: TensorDictBase) -> TensorDictBase:
         if self._keys is None:  # fixed by the networks and the loss
@@ -193,11 +166,10 @@ class UpdateGraph:
             self.updates += 1
             if self.updates < self.warmup:
                 return self._eager(batch), count, batch
-            sums, syncs = self._last_warm_up(batch)
-            if syncs:
-                more = f"; {len(syncs) - 1} more: {'; '.join(syncs[1:])}" if len(syncs) > 1 else ""
-                self._give_up(RuntimeError(f"ops of the update wait for the GPU (torch's sync debug mode), "
-                                           f"at {syncs[0]}{more}"[:900]))
+            sums, syncs = self._on_side_stream(lambda: self._eager(batch))
+            err = self._sync_error(syncs, "update")
+            if err is not None:
+                self._give_up(err)
             return sums, count, batch
         try:
             self._capture(batch)
@@ -209,12 +181,5 @@ class UpdateGraph:
         self.updates += 1
         return self._sums, count, self._static
 
-    def _give_up(self, err: Exception):
-        warn_fallback("speed=auto: the CUDA graph of the update", "updating eagerly", err)
-        self.graph_enabled = False
+    def _drop(self) -> None:
         self._graph = self._static = self._sums = None
-
-    @property
-    def captured(self) -> bool:
-        """Whether the updates are graph replays (False during the warm-up and after a fallback)."""
-        return self._graph is not None
