@@ -1,8 +1,8 @@
-"""Object geometry: procedural shapes, containers, mesh loading, registry, scanned extents."""
+"""Object geometry: procedural shapes, containers, mesh loading, size check, open tops, registry,
+scanned extents."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +10,7 @@ import pytest
 import torch
 import trimesh
 
-from siglona import objects as ob
+from siglona.envs import objects as ob
 from siglona.transforms import compute_sigma_points
 
 SHARED_OBJECTS = Path(__file__).resolve().parents[1].parent / "shared" / "objects"
@@ -187,9 +187,12 @@ def test_to_torch():
     assert n.device.type == "cpu"
 
 
-def test_registry_names_and_errors(monkeypatch):
+def test_registry_names_and_errors(tmp_path):
     assert set(ob.PAPER_OBJECTS) <= set(ob.object_names())
     assert set(ob.PAPER_TASKS) == set(ob.PAPER_OBJECTS)
+    # every scanned item under its obj_set folder name, and table 1's two aliases
+    assert set(ob.SCANNED_OBJECTS) == set(ob.SCAN_FILES) | {"apple", "sugar"} and len(ob.SCAN_FILES) == 26
+    assert ob.SCANNED_OBJECTS["apple"] == "plastic_apple" and ob.SCANNED_OBJECTS["sugar"] == "sugar_box"
     for name in ("cuboid", "sphere", "basket", "box", "cylinder"):
         g = ob.make_object(name, num_points=100)
         assert g.name == name and g.is_container == (name in ("basket", "box"))
@@ -197,20 +200,17 @@ def test_registry_names_and_errors(monkeypatch):
     assert 0.15 <= g.extents[1] <= 0.20
     with pytest.raises(KeyError, match="unknown object"):
         ob.make_object("teapot")
-    monkeypatch.delenv(ob.OBJECTS_ENV_VAR, raising=False)
-    with pytest.raises(FileNotFoundError, match=ob.OBJECTS_ENV_VAR):
-        ob.make_object("apple")
-    with pytest.raises(FileNotFoundError, match="visual.ply"):
-        ob.make_object("apple", objects_dir=Path("/nonexistent/dir"))
+    # an objects_dir without the item: one error naming the missing file and the fetch command
+    with pytest.raises(FileNotFoundError, match=r"plastic_apple/visual\.ply.*objects fetch"):
+        ob.make_object("apple", objects_dir=tmp_path)
 
 
 @needs_scans
-@pytest.mark.parametrize("name", list(ob.SCANNED_OBJECTS))
-def test_scanned_objects_match_facts_extents(name, monkeypatch):
-    monkeypatch.setenv(ob.OBJECTS_ENV_VAR, str(SHARED_OBJECTS))
-    g = ob.make_object(name, num_points=1000)
+@pytest.mark.parametrize("name", list(FACTS_EXTENTS))
+def test_scanned_objects_match_facts_extents(name):
+    g = ob.make_object(name, objects_dir=SHARED_OBJECTS, num_points=1000)
     check_geometry(g)
-    assert g.kind == "mesh" and not g.is_container
+    assert g.kind == "scan" and not g.is_container and not g.vertical
     # the dense visual scans sit within 2.5 mm of the FACTS.md extents (which match the
     # coarse collision hulls within 0.5 mm, see below)
     np.testing.assert_allclose(g.extents, FACTS_EXTENTS[name], atol=2.5e-3)
@@ -219,4 +219,92 @@ def test_scanned_objects_match_facts_extents(name, monkeypatch):
     # outward normals: points on the far side of the centroid face away from it
     d = g.points - g.points.mean(0)
     assert (np.sum(d * g.normals, 1) > 0).mean() > 0.95
-    assert os.environ[ob.OBJECTS_ENV_VAR] == str(SHARED_OBJECTS)
+
+
+def _box_file(tmp_path, extents, name="box_mm.stl"):
+    path = tmp_path / name
+    trimesh.creation.box(extents=extents).export(path)
+    return path
+
+
+def test_size_check_refuses_a_millimetre_mesh_and_scale_fixes_it(tmp_path):
+    """A 40 x 180 x 60 mm box drawn in millimetres: 180 'm' long, refused with its name, extents
+    and the scale to give; at scale 0.001 it is the 0.04 x 0.18 x 0.06 m box."""
+    path = _box_file(tmp_path, (40.0, 180.0, 60.0))
+    with pytest.raises(ValueError) as err:
+        ob.load_mesh(path, num_points=100)
+    msg = str(err.value)
+    assert "box_mm.stl" in msg and "40 x 180 x 60" in msg and "scale: 0.001" in msg
+    g = ob.load_mesh(path, scale=0.001, num_points=500)
+    check_geometry(g, 500)
+    np.testing.assert_allclose(g.extents, [0.04, 0.18, 0.06], atol=1e-7)
+    # surface samples of the scaled box lie on its faces: |coordinate| = half extent on one axis
+    on_face = np.isclose(np.abs(g.points), g.extents / 2, atol=1e-6).any(1)
+    assert on_face.all()
+    # too small: 5 mm at scale 1
+    tiny = _box_file(tmp_path, (0.005, 0.004, 0.003), "tiny.obj")
+    with pytest.raises(ValueError, match=r"tiny\.obj.*longest 0\.005 m.*larger scale"):
+        ob.load_mesh(tiny)
+    # the bounds themselves pass
+    assert ob.load_mesh(_box_file(tmp_path, (3.0, 1.0, 1.0), "big.ply"), num_points=10).extents.max() == 3.0
+    with pytest.raises(ValueError, match="scale must be a positive length"):
+        ob.load_mesh(path, scale=-0.001)
+
+
+def test_mesh_cache_returns_equal_independent_copies(tmp_path):
+    path = _box_file(tmp_path, (0.1, 0.2, 0.3), "c.obj")
+    a = ob.load_mesh(path, num_points=200, seed=3)
+    b = ob.load_mesh(path, num_points=200, seed=3, name="other", container=True)
+    np.testing.assert_array_equal(a.points, b.points)
+    assert b.name == "other" and b.is_container and not a.is_container
+    b.points[:] = 0.0  # the caller's copy: the cache is untouched
+    c = ob.load_mesh(path, num_points=200, seed=3)
+    np.testing.assert_array_equal(a.points, c.points)
+    # another seed samples afresh
+    assert not np.array_equal(ob.load_mesh(path, num_points=200, seed=4).points, a.points)
+
+
+@needs_scans
+def test_ascii_ply_reader_matches_trimesh():
+    """The fast ASCII PLY path gives trimesh's triangles (same corners, up to float32 rounding)."""
+    path = SHARED_OBJECTS / "conditioner" / "visual.ply"
+    v, f = ob._read_ascii_ply(path)
+    ref = trimesh.load(str(path), skip_materials=True, process=False)
+    assert len(f) == len(ref.faces) == 18000
+    mine = np.sort(v[f].reshape(len(f), 9), axis=0)
+    theirs = np.sort(np.asarray(ref.vertices)[ref.faces].reshape(len(f), 9), axis=0)
+    np.testing.assert_allclose(mine, theirs, atol=1e-7)
+    assert ob._read_ascii_ply(SHARED_OBJECTS / "blue_cup" / "visual.ply") is None  # binary: trimesh's
+
+
+def test_open_top_detection():
+    assert ob.has_open_top(ob.make_box(0.18, 0.24, 0.14).mesh)
+    assert ob.has_open_top(ob.make_basket(0.16, 0.2, 0.12).mesh)
+    assert not ob.has_open_top(trimesh.creation.box(extents=(0.18, 0.24, 0.14)))  # solid
+    assert not ob.has_open_top(ob.make_sphere(0.04).mesh)
+    # a tube has no floor under its opening
+    assert not ob.has_open_top(trimesh.creation.annulus(r_min=0.04, r_max=0.05, height=0.1))
+    # a shallow tray: the floor is not deeper than half the height
+    assert not ob.has_open_top(ob.make_box(0.2, 0.2, 0.04, wall=0.005, floor=0.03).mesh)
+    # an L-shaped step: deep on one side but no walls around the low part
+    step = trimesh.util.concatenate([trimesh.creation.box(extents=(0.1, 0.2, 0.02)),
+                                     trimesh.creation.box(extents=(0.1, 0.2, 0.2),
+                                                          transform=trimesh.transformations.translation_matrix(
+                                                              [0.1, 0.0, 0.09]))])
+    assert not ob.has_open_top(step)
+    # the box upside down (opening at -z) is no container either
+    flipped = ob.make_box(0.18, 0.24, 0.14).mesh.copy()
+    flipped.apply_transform(trimesh.transformations.rotation_matrix(np.pi, [1, 0, 0]))
+    assert not ob.has_open_top(flipped)
+
+
+def test_stand_on_end_rotates_points_normals_and_extents():
+    g = ob.make_cuboid(0.05, 0.18, 0.04, num_points=300)
+    s = ob.stand_on_end(g)
+    assert s.vertical and not g.vertical
+    # y (the longest side) becomes z by a proper rotation: (x, y, z) -> (z, x, y)
+    np.testing.assert_allclose(s.extents, [0.04, 0.05, 0.18], atol=1e-7)
+    np.testing.assert_allclose(s.points, g.points[:, [2, 0, 1]], atol=1e-7)
+    np.testing.assert_allclose(s.normals, g.normals[:, [2, 0, 1]], atol=1e-7)
+    assert s.longest_axis == 2
+    np.testing.assert_allclose(s.mesh.extents, s.extents, atol=1e-7)

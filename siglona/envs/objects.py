@@ -29,8 +29,16 @@ of the container), a rim at the top, inner walls whose normals point INTO the ca
 inner floor facing up, so a camera looking into the opening sees the inside faces (and the
 back-face test keeps them) while a camera outside sees the outer faces.
 
-Scanned objects of paper table 1 come from ``<objects_dir>/<folder>/visual.ply``
-(``objects_dir`` defaults to the env var ``SIGLONA_OBJECTS``); see :data:`SCANNED_OBJECTS`.
+Scanned objects: the 26 household items of the paper's training set (:data:`SCANNED_OBJECTS`,
+registry names = their ``obj_set`` folders, plus ``apple`` and ``sugar`` as in table 1), read
+from a local folder or fetched into a cache on first use (:mod:`siglona.envs.scans`; the prefetch
+command for offline machines is ``python -m siglona.envs.objects fetch [--dest DIR] [--source
+DIR_OR_ARCHIVE]``, and ``... list`` shows what is where).
+
+Any mesh file trimesh reads (OBJ, PLY, STL, ...) loads with :func:`load_mesh`: scaled, centred,
+checked to be between :data:`MIN_EXTENT` and :data:`MAX_EXTENT` along its longest side, and
+sampled once per process (:func:`load_mesh` keeps a cache keyed by file, scale, points and seed).
+:func:`has_open_top` tells whether a mesh is a container open at +z.
 
 Examples:
     >>> import numpy as np
@@ -44,12 +52,15 @@ Examples:
 
 from __future__ import annotations
 
-import os
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from . import scans
+from .scans import OBJECTS_ENV_VAR, SCAN_FILES
 
 __all__ = [
     "ObjectGeometry",
@@ -57,8 +68,12 @@ __all__ = [
     "PAPER_OBJECTS",
     "PAPER_TASKS",
     "SCANNED_OBJECTS",
+    "SCANNED_GROUP",
     "DIM_RANGES",
     "OBJECTS_ENV_VAR",
+    "MIN_EXTENT",
+    "MAX_EXTENT",
+    "MESH_SUFFIXES",
     "sample_surface",
     "geometry_from_mesh",
     "make_cuboid",
@@ -72,16 +87,22 @@ __all__ = [
     "sample_box",
     "sample_basket",
     "load_mesh",
+    "check_extent",
+    "has_open_top",
+    "stand_on_end",
     "make_object",
     "object_names",
 ]
 
-OBJECT_KINDS = ("cuboid", "sphere", "cylinder", "basket", "box", "mesh")
+OBJECT_KINDS = ("cuboid", "sphere", "cylinder", "basket", "box", "mesh", "scan")
 CONTAINER_KINDS = ("basket", "box")
 
 #: The eight objects of paper table 1, in the table's column order.
 PAPER_OBJECTS = ("cuboid", "apple", "sugar", "sphere", "conditioner", "shampoo", "basket", "box")
-#: Task of each table-1 object: short-axis grasp, long-axis grasp or release into a container.
+#: Task of each table-1 object as the paper's table groups them: short-axis grasp, long-axis grasp
+#: or release into a container. The env assigns task types by the reference's rule instead
+#: (:func:`siglona.envs.task.task_type`), under which the sugar box (0.176 m long, second side
+#: 0.53 of that) is a long-axis grasp and a sphere (at most 0.08 m across) a short-axis one.
 PAPER_TASKS = {
     "cuboid": "short",
     "apple": "short",
@@ -92,15 +113,16 @@ PAPER_TASKS = {
     "basket": "release",
     "box": "release",
 }
-#: Registry name -> folder of the scanned mesh under ``objects_dir`` (file ``visual.ply``).
-SCANNED_OBJECTS = {
-    "apple": "plastic_apple",
-    "sugar": "sugar_box",
-    "conditioner": "conditioner",
-    "shampoo": "shampoo",
-}
-SCAN_FILE = "visual.ply"
-OBJECTS_ENV_VAR = "SIGLONA_OBJECTS"
+#: Registry name -> item (``obj_set`` folder, a key of :data:`siglona.envs.scans.SCAN_FILES`):
+#: every item under its own name, and table 1's ``apple`` and ``sugar`` as aliases.
+SCANNED_OBJECTS = {**{name: name for name in SCAN_FILES}, "apple": "plastic_apple", "sugar": "sugar_box"}
+#: The name that stands for all 26 items at once (each item once, aliases not repeated).
+SCANNED_GROUP = "scanned"
+#: Longest side of a mesh after its scale (metres): outside this range a file is refused, most
+#: likely drawn in millimetres (or kilometres) rather than metres.
+MIN_EXTENT, MAX_EXTENT = 0.01, 3.0
+#: The suffixes a folder entry of an object set expands to.
+MESH_SUFFIXES = (".ply", ".obj", ".stl")
 
 #: Ranges used by the ``sample_*`` functions (metres).
 DIM_RANGES = {
@@ -127,9 +149,12 @@ class ObjectGeometry:
         extents: ``(3,)`` float32 size of the axis-aligned bounding box.
         longest_axis: index (0, 1, 2) of the largest extent; :attr:`longest_axis_vector` is
             the matching unit vector.
-        is_container: True for baskets and boxes (release targets).
+        is_container: True for baskets, boxes and meshes declared (or detected) as containers:
+            release targets.
         dims: the parameters the shape was built from (empty for meshes but ``scale``/``path``).
         mesh: the centred :class:`trimesh.Trimesh` the points were sampled from (for rendering).
+        vertical: True for a primitive stood on end (:func:`stand_on_end`): its longest side is
+            its z axis, which the env keeps up.
     """
 
     name: str
@@ -141,6 +166,7 @@ class ObjectGeometry:
     is_container: bool
     dims: dict = field(default_factory=dict)
     mesh: trimesh.Trimesh | None = field(default=None, repr=False, compare=False)
+    vertical: bool = False
 
     @property
     def longest_axis_vector(self) -> np.ndarray:
@@ -207,17 +233,20 @@ def geometry_from_mesh(
 ) -> ObjectGeometry:
     """Centres ``mesh`` at its bounding-box centre, fixes its orientation, samples its surface.
 
-    Orientation: a watertight mesh gets consistent, outward winding from
-    :func:`trimesh.repair.fix_normals`. A mesh that is not watertight (e.g. a scan with holes)
-    keeps its own triangle winding (the normals it was saved with); only if its winding is
-    consistent and its signed volume is negative is the whole mesh inverted.
+    Orientation: a mesh whose winding is consistent (watertight or not) is inverted as a whole if
+    its signed volume is negative, and otherwise keeps the normals it was saved with; a watertight
+    mesh with inconsistent winding is repaired by :func:`trimesh.repair.fix_normals` (per body).
+    A mesh with neither (e.g. a scan with holes and flipped patches) keeps its own winding.
+    The consistent case skips ``fix_normals``, whose graph search takes ~0.1-0.9 s on a 20k-face
+    scan and leaves every shipped scan unchanged.
     """
     mesh = mesh.copy(include_cache=False) if hasattr(mesh, "copy") else mesh
     mesh.apply_translation(-mesh.bounds.mean(axis=0))
-    if mesh.is_watertight:
+    if mesh.is_winding_consistent:
+        if mesh.volume < 0:
+            mesh.invert()
+    elif mesh.is_watertight:
         trimesh.repair.fix_normals(mesh, multibody=True)
-    elif mesh.is_winding_consistent and mesh.volume < 0:
-        mesh.invert()
     points, normals = sample_surface(mesh, num_points, seed)
     extents = np.asarray(mesh.extents, dtype=np.float32)
     return ObjectGeometry(
@@ -372,12 +401,66 @@ def sample_basket(rng: np.random.Generator, *, num_points=DEFAULT_NUM_POINTS, na
 
 
 # ---------------------------------------------------------------------------- mesh files
+def _read_ascii_ply(path: Path):
+    """``(vertices [V, 3], faces [F, 3])`` of an ASCII PLY whose first element is the vertices
+    (scalar properties, x y z among them) and whose second is triangles (a leading vertex-index
+    list of 3, any further properties ignored); None for any other layout (trimesh reads those).
+
+    Parses each block with :func:`numpy.loadtxt` (~10x faster than trimesh's line-by-line ASCII
+    reader, which takes ~0.4 s per ASCII scan of the training set).
+    """
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply" or f.readline().split()[:2] != [b"format", b"ascii"]:
+            return None
+        elements: list[list] = []  # [name, count, [(property, is_list)]]
+        while True:
+            line = f.readline()
+            if not line:
+                return None
+            tok = line.split()
+            if not tok or tok[0] in (b"comment", b"obj_info"):
+                continue
+            if tok[0] == b"end_header":
+                break
+            if tok[0] == b"element" and len(tok) == 3:
+                elements.append([tok[1], int(tok[2]), []])
+            elif tok[0] == b"property" and elements:
+                elements[-1][2].append((tok[-1], tok[1] == b"list"))
+            else:
+                return None
+        if len(elements) < 2 or elements[0][0] != b"vertex" or elements[1][0] != b"face":
+            return None
+        vprops, fprops = elements[0][2], elements[1][2]
+        names = [n for n, _ in vprops]
+        if any(is_list for _, is_list in vprops) or not {b"x", b"y", b"z"} <= set(names):
+            return None
+        if not fprops or not fprops[0][1]:
+            return None
+        nv, nf = elements[0][1], elements[1][1]
+        vlines = [f.readline() for _ in range(nv)]
+        flines = [f.readline() for _ in range(nf)]
+    try:
+        v = np.loadtxt(vlines, dtype=np.float64, ndmin=2)
+        fa = np.loadtxt(flines, dtype=np.int64, usecols=(0, 1, 2, 3), ndmin=2)
+    except ValueError:
+        return None
+    if v.shape != (nv, len(names)):
+        return None
+    if fa.shape != (nf, 4) or not (fa[:, 0] == 3).all() or fa[:, 1:].min(initial=0) < 0 or fa[:, 1:].max(initial=0) >= nv:
+        return None
+    return v[:, [names.index(b"x"), names.index(b"y"), names.index(b"z")]], fa[:, 1:]
+
+
 def _read_trimesh(path: Path) -> trimesh.Trimesh:
     """Geometry only (vertices, faces) of any file trimesh reads; visuals and textures dropped.
 
     Textures are never needed: a mesh whose texture file is missing, or whose material cannot
     be decoded (e.g. Pillow absent), still yields its triangles.
     """
+    if path.suffix.lower() == ".ply":
+        fast = _read_ascii_ply(path)
+        if fast is not None:
+            return trimesh.Trimesh(vertices=fast[0], faces=fast[1], process=True)
     # Materials are not even read: a missing texture file would otherwise make trimesh log a
     # traceback for every load.
     loaded = trimesh.load(str(path), skip_materials=True)
@@ -402,23 +485,70 @@ def _read_trimesh(path: Path) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices=np.concatenate(verts), faces=np.concatenate(faces), process=True)
 
 
+# (resolved path, size, mtime, scale, points, seed) -> geometry: each file is read and sampled once
+# per process (the 26 scans take ~2-4 s to parse on a small CPU; every env built later reuses them).
+_MESH_CACHE: dict[tuple, ObjectGeometry] = {}
+
+
+def _copy_geometry(g: ObjectGeometry, **changes) -> ObjectGeometry:
+    """A copy whose arrays the caller may modify (the trimesh mesh is shared, read it only)."""
+    return dataclasses.replace(g, points=g.points.copy(), normals=g.normals.copy(), extents=g.extents.copy(),
+                               dims=dict(g.dims), **changes)
+
+
+def check_extent(extents, path, scale: float = 1.0) -> None:
+    """Refuses a mesh whose longest side (after ``scale``) is outside [MIN_EXTENT, MAX_EXTENT] m,
+    with one error naming the file, its extents and the ``scale`` that would fit."""
+    ext = np.asarray(extents, dtype=np.float64)
+    longest = float(ext.max())
+    if MIN_EXTENT <= longest <= MAX_EXTENT:
+        return
+    size = " x ".join(f"{v:.4g}" for v in ext)
+    if longest > MAX_EXTENT:
+        hint = (f"give the file's unit as its scale, e.g. {{path: {path}, scale: 0.001}} for millimetres "
+                "(0.01 for centimetres)")
+    else:
+        hint = f"give a larger scale (the file's unit in metres), e.g. {{path: {path}, scale: 10}}"
+    raise ValueError(f"mesh {path}: extents {size} m after scale {scale:g} (longest {longest:.4g} m) are "
+                     f"outside [{MIN_EXTENT}, {MAX_EXTENT}] m; {hint}")
+
+
 def load_mesh(
-    path, scale: float = 1.0, name: str | None = None, *, num_points=DEFAULT_NUM_POINTS, seed=0
+    path, scale: float = 1.0, name: str | None = None, *, num_points=DEFAULT_NUM_POINTS, seed=0,
+    container: bool = False, check_size: bool = True,
 ) -> ObjectGeometry:
     """Loads a mesh file (OBJ, PLY, STL, ... anything trimesh reads) as an :class:`ObjectGeometry`.
 
     The vertices are multiplied by ``scale`` and centred at the bounding-box centre; textures and
     materials are ignored (a missing texture file is fine). Normals: see
-    :func:`geometry_from_mesh` (watertight meshes are re-oriented outward; non-watertight scans
-    keep the winding of the file, which for the shipped scans points outward).
+    :func:`geometry_from_mesh` (consistently wound meshes are oriented outward; others keep the
+    winding of the file, which for the shipped scans points outward). The mesh keeps its own axes:
+    its +z is up when the env places it. ``container=True`` makes it a release target (its
+    opening, if any, should face +z; see :func:`has_open_top`).
+
+    With an int ``seed`` the result is cached for the process (keyed by the file's path, size and
+    modification time, ``scale``, ``num_points`` and ``seed``); a Generator seed samples afresh.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: the file cannot be read as a triangle mesh (message names the file).
+        ValueError: the file cannot be read as a triangle mesh, or (``check_size``) its longest side
+            after ``scale`` is outside [MIN_EXTENT, MAX_EXTENT] m (the message names the file).
     """
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
+    _check_positive(scale=scale)
+    name = path.stem if name is None else name
+    kind = "mesh"
+    key = None
+    if isinstance(seed, (int, np.integer)):
+        st = path.stat()
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns, float(scale), int(num_points), int(seed))
+        if key in _MESH_CACHE:
+            g = _MESH_CACHE[key]
+            if check_size:
+                check_extent(g.extents, path, scale)
+            return _copy_geometry(g, name=name, is_container=bool(container))
     try:
         mesh = _read_trimesh(path)
         if len(mesh.faces) == 0:
@@ -426,10 +556,104 @@ def load_mesh(
     except Exception as exc:  # one clear error, whatever trimesh raised
         raise ValueError(f"could not read a triangle mesh from {path}: {exc}") from exc
     if scale != 1.0:
-        _check_positive(scale=scale)
         mesh.apply_scale(scale)
-    name = path.stem if name is None else name
-    return geometry_from_mesh(mesh, name, "mesh", num_points, seed, {"path": str(path), "scale": scale})
+    if check_size:
+        check_extent(mesh.extents, path, scale)
+    g = geometry_from_mesh(mesh, name, kind, num_points, seed, {"path": str(path), "scale": scale})
+    if key is not None:
+        _MESH_CACHE[key] = g
+        g = _copy_geometry(g)
+    g.is_container = bool(container)
+    return g
+
+
+# ---------------------------------------------------------------------------- containers, poses
+def _ray_hits(origins: np.ndarray, direction: np.ndarray, tri: np.ndarray, chunk: int = 16) -> np.ndarray:
+    """Distance along ``direction`` (unit, shared) from each origin [R, 3] to the nearest triangle
+    of ``tri`` [F, 3, 3] (both sides count), inf where the ray misses (Moller-Trumbore)."""
+    a = tri[:, 0]
+    e1, e2 = tri[:, 1] - a, tri[:, 2] - a
+    pvec = np.cross(direction, e2)  # [F, 3]
+    det = np.einsum("fi,fi->f", e1, pvec)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    out = np.full(len(origins), np.inf)
+    for s in range(0, len(origins), chunk):
+        tvec = origins[s:s + chunk, None, :] - a[None]  # [r, F, 3]
+        u = np.einsum("rfi,fi->rf", tvec, pvec) * inv
+        qvec = np.cross(tvec, e1[None])
+        v = np.einsum("i,rfi->rf", direction, qvec) * inv
+        t = np.einsum("rfi,fi->rf", qvec, e2) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
+        out[s:s + chunk] = np.where(hit, t, np.inf).min(axis=1)
+    return out
+
+
+def has_open_top(mesh: trimesh.Trimesh, *, grid: int = 7, min_depth: float = 0.5) -> bool:
+    """Whether ``mesh`` (its +z up) is a container open at the top: a cavity under its opening.
+
+    Rays cast straight down over the central half of the footprint (``grid`` x ``grid`` of them)
+    must all hit the mesh (a floor: a tube or a ring is no container), the median hit must lie
+    deeper than ``min_depth`` of the height below the top (a tray or a solid top is no
+    container), and from a point a quarter of the way up from each deep hit towards the top, rays
+    in 8 horizontal directions must all hit a wall (an L-shaped step is no container; at most 16
+    such probes, evenly spread over the deep hits).
+    """
+    m = mesh
+    lo, hi = np.asarray(m.bounds[0], dtype=np.float64), np.asarray(m.bounds[1], dtype=np.float64)
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    height = hi[2] - lo[2]
+    if height <= 0:
+        return False
+    tri = np.asarray(m.triangles, dtype=np.float64)
+    g = (np.arange(grid) + 0.5) / grid - 0.5  # in (-0.5, 0.5): the central half of each side
+    gx, gy = np.meshgrid(centre[0] + g * half[0], centre[1] + g * half[1], indexing="ij")
+    top = hi[2] + 0.1 * height + 1e-3
+    origins = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, top)], -1)
+    t = _ray_hits(origins, np.array([0.0, 0.0, -1.0]), tri)
+    if not np.isfinite(t).all():
+        return False
+    z_hit = top - t
+    depth = (hi[2] - z_hit) / height
+    if np.median(depth) < min_depth:
+        return False
+    deep = np.flatnonzero(depth >= min_depth)
+    deep = deep[np.linspace(0, len(deep) - 1, min(len(deep), 16)).round().astype(int)]  # at most 16 probes
+    inside = origins[deep].copy()
+    inside[:, 2] = z_hit[deep] + 0.25 * (hi[2] - z_hit[deep])
+    # only triangles that reach the probes' heights can stop a horizontal ray
+    zt = tri[:, :, 2]
+    near = (zt.max(1) >= inside[:, 2].min()) & (zt.min(1) <= inside[:, 2].max())
+    for ang in np.arange(8) * (np.pi / 4):
+        d = np.array([np.cos(ang), np.sin(ang), 0.0])
+        if not np.isfinite(_ray_hits(inside, d, tri[near])).all():
+            return False
+    return True
+
+
+# Proper rotation (a cyclic permutation of the axes) that turns object axis k into +z.
+_AXIS_TO_Z = {
+    0: np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+    1: np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+    2: np.eye(3),
+}
+
+
+def stand_on_end(g: ObjectGeometry) -> ObjectGeometry:
+    """``g`` rotated so that its longest side is its z axis (the env keeps z up): a primitive
+    standing vertical, ``vertical=True``. Points, normals, extents and mesh are rotated alike."""
+    R = _AXIS_TO_Z[int(g.longest_axis)]
+    mesh = None
+    if g.mesh is not None:
+        mesh = g.mesh.copy()
+        T = np.eye(4)
+        T[:3, :3] = R
+        mesh.apply_transform(T)
+    extents = (np.abs(R) @ g.extents.astype(np.float64)).astype(np.float32)
+    return dataclasses.replace(
+        g, points=(g.points @ R.T.astype(np.float32)).astype(np.float32),
+        normals=(g.normals @ R.T.astype(np.float32)).astype(np.float32), extents=extents,
+        longest_axis=int(np.argmax(extents)), dims={**g.dims, "vertical": True}, mesh=mesh, vertical=True)
 
 
 # ---------------------------------------------------------------------------- registry
@@ -443,7 +667,7 @@ _PROCEDURAL = {
 
 
 def object_names() -> tuple[str, ...]:
-    """Every name :func:`make_object` accepts."""
+    """Every name :func:`make_object` accepts: the procedural shapes, then the scanned items."""
     return tuple(_PROCEDURAL) + tuple(SCANNED_OBJECTS)
 
 
@@ -455,12 +679,14 @@ def make_object(
     num_points: int = DEFAULT_NUM_POINTS,
     seed=0,
 ) -> ObjectGeometry:
-    """Builds a registry object (paper table 1 names plus ``"cylinder"``).
+    """Builds a registry object (:func:`object_names`).
 
     Procedural names: with ``rng`` the dims are drawn from :data:`DIM_RANGES` (and ``rng``
     drives the surface samples); without, the mid-range dims are used and ``seed`` drives the
-    samples. Scanned names (:data:`SCANNED_OBJECTS`) load ``<objects_dir>/<folder>/visual.ply``;
-    ``objects_dir`` defaults to the environment variable ``SIGLONA_OBJECTS``.
+    samples. Scanned names (:data:`SCANNED_OBJECTS`) load the item's file from the folder that
+    :func:`siglona.envs.scans.resolve_objects_dir` picks (``objects_dir``, ``$SIGLONA_OBJECTS``,
+    ``../shared/objects`` of a checkout, else the user cache, filled on first use); a scan keeps
+    the upright pose it was scanned in and is never a container.
     """
     if name in _PROCEDURAL:
         make, sample = _PROCEDURAL[name]
@@ -468,13 +694,13 @@ def make_object(
             return sample(rng, num_points=num_points, name=name)
         return make(**_nominal(name), num_points=num_points, seed=seed, name=name)
     if name in SCANNED_OBJECTS:
-        if objects_dir is None:
-            objects_dir = os.environ.get(OBJECTS_ENV_VAR)
-        if not objects_dir:
-            raise FileNotFoundError(
-                f"object {name!r} is a scanned mesh: pass objects_dir= or set ${OBJECTS_ENV_VAR} to the "
-                f"folder holding {SCANNED_OBJECTS[name]}/{SCAN_FILE}"
-            )
-        path = Path(objects_dir) / SCANNED_OBJECTS[name] / SCAN_FILE
-        return load_mesh(path, name=name, num_points=num_points, seed=seed if rng is None else rng)
+        path = scans.scan_path(SCANNED_OBJECTS[name], objects_dir)
+        g = load_mesh(path, name=name, num_points=num_points, seed=seed if rng is None else rng)
+        g.kind = "scan"
+        g.dims["item"] = SCANNED_OBJECTS[name]
+        return g
     raise KeyError(f"unknown object {name!r}; known: {', '.join(object_names())}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(scans.main())
