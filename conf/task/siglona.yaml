@@ -16,11 +16,13 @@ compile_reset: false      # the reset's maths compiled too: object and targets, 
 compile_controller: false # the low-level controller's step before the physics compiled: frame, history, controller, joint targets (opt-in; timed only with the others of +speed=graphs)
 reset_forward: false      # MuJoCo's forward pass after a reset: not needed (the reset observation reads only qpos / qvel; the next step recomputes the rest; same rollout); true for terms that read xpos, contacts or sensors of a reset world
 objects:
-  names: [cuboid, sphere, cylinder, box, basket]
-  variants: 32
-  num_points: 1000
-  objects_dir: null       # folder of the scanned items (default $SIGLONA_OBJECTS)
-  random_up_axis: true
+  mix: paper              # paper: cuboid, sphere, cylinder, the 26 scanned items, box, basket (containers); procedural: no scans; none
+  names: []               # added to the mix: registry names, mesh files, folders, {path: f.obj, scale: 0.001, container: true|false|auto, name: label}
+  variants: 32            # random draws of each procedural shape
+  num_points: 1000        # surface samples per object
+  objects_dir: null       # folder of the scanned items; null: $SIGLONA_OBJECTS, ../shared/objects of a checkout, else ~/.cache/siglona/objects (fetched on first use)
+  vertical_prob: 0.01     # a cuboid / cylinder stands on end (else lies; scans and meshes keep their file's +z up)
+  random_up_axis: false   # true: graspables rest on a random face instead (the rule before the reference's)
   seed: 0
 spawn:
   ahead: [1.0, 3.0]

@@ -9,9 +9,10 @@ Frames and conventions (world z-up):
 * The end-effector (EE) is the gripper centre, rigidly fixed to the base at ``gripper_center``
   (0.41, 0, -0.07) m; its pose is (position, base yaw, base pitch); positive pitch is nose down.
 * The approach direction ``u`` is a horizontal unit vector pointing from the robot's side towards
-  the object. ``tau_short`` (every side fits the 0.12 m aperture) and ``tau_release`` approach along
-  the line from the robot's start to the object; ``tau_long`` approaches orthogonally to the long
-  axis when that axis lies flat (the side facing the robot's start), else like ``tau_short``.
+  the object. ``tau_short`` (no long side across the aperture, see :func:`task_type`) and
+  ``tau_release`` approach along the line from the robot's start to the object; ``tau_long``
+  approaches orthogonally to the long axis when that axis lies flat (the side facing the robot's
+  start), else like ``tau_short``.
 * The optimal EE position stands ``offset`` (0.05 short, 0.07 long, 0.10 release, facts sheet)
   outside the object's support along ``u``: p* = c - (h_u + offset) u, with h_u the half-width of
   the object's box along u. Its height is the object centre's for grasps and ``release_height``
@@ -57,10 +58,23 @@ class TaskGeometryConfig:
             raise ValueError("task.geometry success / failure bounds must be positive")
 
 
-def task_type(extents: torch.Tensor, is_container: torch.Tensor, aperture: float) -> torch.Tensor:
-    """tau_release for containers, tau_long when the longest side exceeds the aperture, else
-    tau_short (long [N])."""
-    long = extents.max(-1).values > aperture
+#: Second-longest / longest extent above which an object counts as isotropic ("round-ish"):
+#: no long axis to approach across, so never tau_long (the reference's rule).
+ISOTROPY_RATIO = 0.6
+
+
+def task_type(extents: torch.Tensor, is_container: torch.Tensor, aperture: float,
+              vertical: torch.Tensor | None = None) -> torch.Tensor:
+    """Task type per object (long [N]), the reference's rule: tau_release for containers;
+    tau_long for an object that is not stood on end (``vertical`` [N], default none is), whose
+    longest side exceeds ``aperture`` and that is not isotropic (second-longest / longest side
+    <= :data:`ISOTROPY_RATIO`); tau_short otherwise. ``extents`` [N, 3]."""
+    top2 = extents.topk(2, dim=-1).values
+    longest, second = top2[:, 0], top2[:, 1]
+    isotropic = second > ISOTROPY_RATIO * longest
+    long = (longest > aperture) & ~isotropic
+    if vertical is not None:
+        long = long & ~vertical
     t = torch.where(long, TASK_LONG, TASK_SHORT)
     return torch.where(is_container, TASK_RELEASE, t).long()
 

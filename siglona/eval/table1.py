@@ -209,6 +209,7 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     from omegaconf import OmegaConf
 
     from siglona.config import to_container
+    from siglona.envs.object_bank import single_object_entries
     from siglona.envs.pipeline import make_siglona_env
     from siglona.checkpoint import load_checkpoint
 
@@ -220,7 +221,8 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     tcfg.seed = ecfg.seed
     tcfg.env.num_envs = num_worlds
     tcfg.perception = OmegaConf.create(to_container(cfg.perception))
-    tcfg.task.objects.names = list(ecfg.objects)
+    tcfg.task.objects.mix = "none"  # only the evaluated objects: column i is the bank's object i
+    tcfg.task.objects.names = single_object_entries(ecfg.objects)[1]
     tcfg.task.objects.variants = 1
     if cfg.task.objects.get("objects_dir"):
         tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
@@ -244,6 +246,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
     ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
     from siglona.config import from_dict, to_container
+    from siglona.envs.object_bank import single_object_entries
     from siglona.runtime import apply_matmul_precision, resolve_device
 
     run_dir = Path(run_dir)
@@ -254,7 +257,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
     device = resolve_device(str(cfg.device))
     apply_matmul_precision(cfg, device)
-    objects = list(ecfg.objects)
+    objects = single_object_entries(ecfg.objects)[0]  # a folder or `scanned` gives one column per mesh
     n_obj = len(objects)
     side = ecfg.runs if ecfg.parallel_runs else 1  # runs in one rollout
     per_world = trial_layout(n_obj, ecfg.trials, side)
