@@ -277,6 +277,25 @@ def test_ascii_ply_reader_matches_trimesh():
     assert ob._read_ascii_ply(SHARED_OBJECTS / "blue_cup" / "visual.ply") is None  # binary: trimesh's
 
 
+def test_ascii_ply_of_trimesh_and_a_quad_file(tmp_path):
+    """trimesh's own ASCII export takes the fast path; a quad face falls back to trimesh."""
+    box = trimesh.creation.box(extents=(0.1, 0.2, 0.3))
+    path = tmp_path / "ascii.ply"
+    path.write_bytes(trimesh.exchange.ply.export_ply(box, encoding="ascii"))
+    v, f = ob._read_ascii_ply(path)
+    np.testing.assert_allclose(v[f], box.vertices[box.faces], atol=1e-7)
+    quad = tmp_path / "quad.ply"
+    # a pyramid on a square base: one quad, four triangles
+    quad.write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
+                    "property float z\nelement face 5\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n0.1 0 0\n0.1 0.1 0\n0 0.1 0\n0.05 0.05 0.2\n"
+                    "4 3 2 1 0\n3 0 1 4\n3 1 2 4\n3 2 3 4\n3 3 0 4\n")
+    assert ob._read_ascii_ply(quad) is None
+    g = ob.load_mesh(quad, num_points=50)  # trimesh triangulates it
+    np.testing.assert_allclose(g.extents, [0.1, 0.1, 0.2], atol=1e-7)
+    assert len(g.mesh.faces) == 6 and g.mesh.is_watertight
+
+
 def test_open_top_detection():
     assert ob.has_open_top(ob.make_box(0.18, 0.24, 0.14).mesh)
     assert ob.has_open_top(ob.make_basket(0.16, 0.2, 0.12).mesh)

@@ -437,6 +437,8 @@ def _read_ascii_ply(path: Path):
         if not fprops or not fprops[0][1]:
             return None
         nv, nf = elements[0][1], elements[1][1]
+        if nv == 0 or nf == 0:
+            return None
         vlines = [f.readline() for _ in range(nv)]
         flines = [f.readline() for _ in range(nf)]
     try:
@@ -446,7 +448,9 @@ def _read_ascii_ply(path: Path):
         return None
     if v.shape != (nv, len(names)):
         return None
-    if fa.shape != (nf, 4) or not (fa[:, 0] == 3).all() or fa[:, 1:].min(initial=0) < 0 or fa[:, 1:].max(initial=0) >= nv:
+    if fa.shape != (nf, 4) or not (fa[:, 0] == 3).all():
+        return None
+    if fa[:, 1:].min(initial=0) < 0 or fa[:, 1:].max(initial=0) >= nv:
         return None
     return v[:, [names.index(b"x"), names.index(b"y"), names.index(b"z")]], fa[:, 1:]
 
