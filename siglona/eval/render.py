@@ -41,6 +41,82 @@ def draw_points(img: np.ndarray, uv: np.ndarray, color=(255, 40, 40), radius: in
     return out
 
 
+def go2_view_model(robot_cfg):
+    """The Go2's MjModel with its visual meshes (physics geometry alone where those are missing:
+    still drawable)."""
+    import dataclasses
+
+    from siglona.envs.robot import build_go2_model
+
+    try:
+        return build_go2_model(dataclasses.replace(robot_cfg, visual=True))
+    except Exception:  # visual meshes missing
+        return build_go2_model(dataclasses.replace(robot_cfg, visual=False))
+
+
+def write_mp4(path, frames: np.ndarray, fps: int = 50):
+    """Write uint8 frames ``[T, H, W, 3]`` (or ``[T, H, W, 1]``) as an H.264 mp4 at ``fps``; odd
+    heights or widths get one black row or column (yuv420p needs even sizes). Returns the path."""
+    from pathlib import Path
+
+    import imageio.v2 as imageio
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] not in (1, 3) or frames.dtype != np.uint8:
+        raise ValueError(f"write_mp4: frames must be uint8 [T, H, W, 3], got {frames.dtype} {tuple(frames.shape)}")
+    if frames.shape[0] == 0:
+        raise ValueError("write_mp4: no frames")
+    if frames.shape[-1] == 1:
+        frames = np.repeat(frames, 3, axis=-1)
+    t, h, w, _ = frames.shape
+    if h % 2 or w % 2:
+        frames = np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with imageio.get_writer(str(path), format="FFMPEG", fps=fps, codec="libx264", pixelformat="yuv420p",
+                            macro_block_size=1, ffmpeg_log_level="error") as writer:
+        for f in frames:
+            writer.append_data(f)
+    return path
+
+
+def side_by_side(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Two uint8 frames ``[H, W, 3]`` next to each other, the shorter one centred vertically on
+    black."""
+    h = max(left.shape[0], right.shape[0])
+
+    def pad(img):
+        top = (h - img.shape[0]) // 2
+        return np.pad(img, ((top, h - img.shape[0] - top), (0, 0), (0, 0)))
+
+    return np.concatenate([pad(left), pad(right)], axis=1)
+
+
+def rollout_states(env, policy, steps: int, deterministic: bool = True):
+    """Roll ``policy`` (a callable on the env's tensordict) on a (transformed) LocoManipEnv for
+    ``steps`` steps from a reset; yields, for world 0 after every step, ``(qpos [nq] float64, object
+    surface points in the world frame [K, 3], Sigma Points in the camera frame [7, 3] or None,
+    the step's tensordict)``. Reads world 0's state on the host every step (rendering needs it)."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    base = getattr(env, "base_env", env)
+    go2 = getattr(base.base, "go2", None)
+    if go2 is None:
+        raise ValueError("the env has no simulated Go2 to draw (task.base=ideal)")
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with torch.no_grad(), set_exploration_type(mode):
+        td = env.reset()
+        for _ in range(steps):
+            td = policy(td)
+            step, td = env.step_and_maybe_reset(td)
+            qpos = go2.sim.qpos[0].cpu().numpy().astype(np.float64)
+            pts = (base.obj_rot[0] @ base.bank.points[base.obj_idx[0]].T).T + base.obj_pos[0]
+            nxt = step["next"]
+            sigma = nxt["sigma_points"][0].cpu().numpy() if "sigma_points" in nxt.keys() else None
+            yield qpos, pts.cpu().numpy(), sigma, step
+
+
 class RolloutRenderer:
     """Renders frames of one world from its state.
 
@@ -54,14 +130,9 @@ class RolloutRenderer:
 
         import mujoco
 
-        from siglona.envs.robot import build_go2_model
-
         self.mujoco = mujoco
         cfg = dataclasses.replace(robot_cfg, visual=True)
-        try:
-            self.model = build_go2_model(cfg)
-        except Exception:  # visual meshes missing: physics geometry is still drawable
-            self.model = build_go2_model(dataclasses.replace(robot_cfg, visual=False))
+        self.model = go2_view_model(robot_cfg)
         self.model.vis.global_.offwidth = max(width, cfg.camera.width)
         self.model.vis.global_.offheight = max(height, cfg.camera.height)
         self.data = mujoco.MjData(self.model)
@@ -104,38 +175,31 @@ class RolloutRenderer:
         self.third.close()
 
 
-def record_rollout(env, policy, steps: int = 150) -> dict[str, np.ndarray] | None:
+def record_rollout(env, policy, steps: int = 150, width: int = 320, height: int = 240,
+                   deterministic: bool = True) -> dict[str, np.ndarray] | None:
     """Roll ``policy`` on world 0 of a (transformed) LocoManipEnv and render it.
 
-    Returns ``{"ego": [T, 3, H, W], "third": [T, 3, h, w]}`` uint8 arrays (wandb's layout), or
-    None (with one warning) where MuJoCo has no GL backend.
+    Returns ``{"ego": [T, 3, H, W], "third": [T, 3, height, width]}`` uint8 arrays (wandb's
+    layout; the ego view at the camera's resolution, the Sigma Points drawn), or None (with one
+    warning) where MuJoCo has no GL backend or the env simulates no Go2.
     """
-    import torch
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     ok, why = gl_available()
     if not ok:
         warnings.warn(f"rollout video skipped: {why}")
         return None
     base = getattr(env, "base_env", env)
-    go2 = getattr(base.base, "go2", None)
-    if go2 is None:
+    if getattr(base.base, "go2", None) is None:
         warnings.warn("rollout video skipped: the env has no simulated Go2 (base=ideal)")
         return None
-    rr = RolloutRenderer(base.cfg.robot)
+    rr = RolloutRenderer(base.cfg.robot, width=width, height=height)
     ego, third = [], []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
-        for _ in range(steps):
-            td = policy(td)
-            step, td = env.step_and_maybe_reset(td)
-            qpos = go2.sim.qpos[0].cpu().numpy().astype(np.float64)
-            pts = (base.obj_rot[0] @ base.bank.points[base.obj_idx[0]].T).T + base.obj_pos[0]
-            sigma = step["next", "sigma_points"][0].cpu().numpy() if "sigma_points" in step["next"].keys() else None
-            e, t = rr.frame(qpos, pts.cpu().numpy(), sigma)
+    try:
+        for qpos, pts, sigma, _ in rollout_states(env, policy, steps, deterministic):
+            e, t = rr.frame(qpos, pts, sigma)
             ego.append(e.transpose(2, 0, 1))
             third.append(t.transpose(2, 0, 1))
-    rr.close()
+    finally:
+        rr.close()
     return {"ego": np.stack(ego), "third": np.stack(third)}
 
 
