@@ -18,6 +18,7 @@ eval:
   parallel_runs: true # the runs side by side in one env (runs x objects x trials worlds); false: one after another
   compile_task: false # torch.compile the task step (off: ~900 steps per checkpoint, likely too few to earn back its compile)
   average_checkpoints: true # rows of one run at several checkpoints: also a row of their mean (± std across the checkpoints)
+  progress_every: 50  # steps between progress lines on stdout (step/total, trials ended, seconds)
 
 hydra:
   run:

@@ -135,3 +135,111 @@ def test_checkpoint_names_resolve(tmp_path, monkeypatch):
         ev.resolve_checkpoint(tmp_path / "other.pt")
     (tmp_path / "other.pt").write_bytes(b"x")
     assert ev.resolve_checkpoint(str(tmp_path / "other.pt")) == tmp_path / "other.pt"
+
+
+def _shipped_state():
+    import siglona.eval.table1 as ev
+
+    path = ev.shipped_policy_path()
+    if not path.is_file():
+        pytest.skip(f"this copy ships no SigLoMa checkpoint ({path})")
+    return torch.load(path, weights_only=True)
+
+
+def _with_config(state, **task):
+    """A copy of a checkpoint whose training config's task section has ``task`` set."""
+    import copy
+    import json
+
+    state = copy.deepcopy(state)
+    cfg = json.loads(state["meta"]["config"])
+    cfg["task"].update(task)
+    state["meta"]["config"] = json.dumps(cfg)
+    return state
+
+
+def test_check_checkpoint_names_the_file_and_what_was_expected(tmp_path):
+    # The shipped policy passes; a locomotion run's checkpoint, a controller file, a dict without
+    # an actor and a file torch cannot read each give one error naming the file and the format.
+    import siglona.eval.table1 as ev
+    from siglona.checkpoint import save_checkpoint
+
+    state = _shipped_state()
+    assert ev.check_checkpoint(ev.shipped_policy_path())["task"]["name"] == "siglona"
+    save_checkpoint(tmp_path / "loco.pt", _with_config(state, name="locomotion"))
+    save_checkpoint(tmp_path / "noactor.pt", {"meta": state["meta"], "iteration": 3})
+    (tmp_path / "noise.pt").write_bytes(np.random.default_rng(0).bytes(256))
+    controller = ev.shipped_policy_path().with_name("go2_controller.pt")
+    cases = {tmp_path / "loco.pt": "trained with task.name=locomotion, not siglona",
+             tmp_path / "noactor.pt": r"has the keys \['iteration', 'meta'\]",
+             tmp_path / "noise.pt": r"does not load with torch.load\(weights_only=True\)"}
+    if controller.is_file():
+        cases[controller] = "is a low-level controller file"
+    for path, why in cases.items():
+        with pytest.raises(ev.CheckpointError, match=rf"{path}.*{why}.*expected a SigLoMa policy checkpoint"):
+            ev.check_checkpoint(path)
+    save_checkpoint(tmp_path / "elsewhere.pt", _with_config(state, controller=str(tmp_path / "gone.pt")))
+    with pytest.raises(FileNotFoundError, match="eval.controller"):
+        ev.check_checkpoint(tmp_path / "elsewhere.pt")
+    assert ev.check_checkpoint(tmp_path / "elsewhere.pt", controller="default")
+
+
+def _eval_cfg(checkpoints, extra=()):
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    overrides = ["device=cpu", f"eval.checkpoints=[{','.join(map(str, checkpoints))}]", "eval.runs=1",
+                 "eval.trials=1", "eval.objects=[sphere]", "eval.wandb_table=false", "logger.backends=[csv]",
+                 *extra]
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        return compose("evaluate", overrides=overrides)
+
+
+def test_every_checkpoint_is_checked_before_the_first_rollout(tmp_path, monkeypatch):
+    # A good checkpoint, then a random file: the error names the file before any env is built.
+    import siglona.envs.pipeline as pipeline
+    from siglona.eval.table1 import CheckpointError, evaluate, shipped_policy_path
+
+    _shipped_state()
+    bad = tmp_path / "random.pt"
+    bad.write_bytes(b"not a checkpoint")
+    built = []
+    monkeypatch.setattr(pipeline, "make_siglona_env", lambda *a, **k: built.append(a))
+    with pytest.raises(CheckpointError, match=str(bad)):
+        evaluate(_eval_cfg([shipped_policy_path(), bad]), tmp_path / "ev")
+    assert built == [] and not (tmp_path / "ev" / "results.json").exists()
+
+
+@pytest.mark.needs_go2
+def test_rows_of_finished_checkpoints_stay_on_disk_when_a_later_one_crashes(tmp_path, capsys):
+    # The shipped policy with 0.2 s episodes (11 steps a trial), then a checkpoint that passes the
+    # check but whose actor does not fit its config (a resized weight): the evaluation raises at
+    # the second, and the first one's row is already in results.json and table.md. Progress
+    # lines (step / total, trials ended, seconds) went to stdout during the rollout.
+    import json
+    import re
+
+    from siglona.checkpoint import save_checkpoint
+    from siglona.eval.table1 import evaluate
+
+    state = _with_config(_shipped_state(), episode_s=0.2)
+    save_checkpoint(tmp_path / "good.pt", state)
+    key = next(k for k, v in state["actor"].items() if v.ndim == 2)
+    state["actor"][key] = torch.zeros(state["actor"][key].shape[0] + 1, state["actor"][key].shape[1])
+    save_checkpoint(tmp_path / "bad.pt", state)
+    out = tmp_path / "ev"
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        evaluate(_eval_cfg([tmp_path / "good.pt", tmp_path / "bad.pt"], ["eval.progress_every=5"]), out)
+    res = json.loads((out / "results.json").read_text())
+    assert res["complete"] is False and res["evaluated"] == [str(tmp_path / "good.pt")]
+    (name,) = res["rows"]
+    assert name.startswith("siglona (seed 0) it") and res["rows"][name]["sphere"]["runs"][0] in (0.0, 100.0)
+    table = (out / "table.md").read_text()
+    assert name in table and "Partial: 1 of 2 checkpoints evaluated." in table
+    printed = capsys.readouterr()
+    steps = [int(m) for m in re.findall(r"\[eval 1/2 .*good.pt\] run 1/1: step (\d+)/11, [01]/1 trials ended, \d+ s",
+                                         printed.out)]
+    assert steps and steps == sorted(steps) and set(steps) <= {5, 10, 11}
+    assert "bad.pt] failed; the rows of the 1 checkpoint(s) before it are in" in printed.err

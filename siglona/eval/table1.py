@@ -8,6 +8,7 @@ Runs differ in their seed (robot and object poses, physics randomisation, percep
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +50,58 @@ def resolve_checkpoint(name) -> Path:
     return path
 
 
+class CheckpointError(ValueError):
+    """A file that is not a SigLoMa policy checkpoint."""
+
+
+EXPECTED_CHECKPOINT = ("a SigLoMa policy checkpoint (a dict with the actor's state under 'actor' and the "
+                       "training config as JSON under meta.config, whose task.name is siglona, as "
+                       "train.py +experiment=siglona writes)")
+
+
+def check_checkpoint(path: str | Path, controller: str | None = None) -> dict:
+    """The training config (a dict) of the SigLoMa policy checkpoint at ``path``, loaded with
+    ``torch.load(weights_only=True)`` on the CPU; a :class:`CheckpointError` naming the file and
+    what was expected where the file is anything else (a locomotion checkpoint, a controller file,
+    a file torch cannot load). With ``controller`` None, the controller the checkpoint was trained
+    with must be on this machine (else a FileNotFoundError naming ``eval.controller``)."""
+    from siglona.checkpoint import load_checkpoint
+
+    path = Path(path)
+    try:
+        state = load_checkpoint(path, map_location="cpu")
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # not a torch file, or one that needs unpickling code
+        raise CheckpointError(f"{path} does not load with torch.load(weights_only=True) "
+                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]}); expected "
+                              f"{EXPECTED_CHECKPOINT}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path} holds a {type(state).__name__}; expected {EXPECTED_CHECKPOINT}")
+    if "format" in state and "obs_size" in state:
+        raise CheckpointError(f"{path} is a low-level controller file (task.controller=...), not a policy; "
+                              f"expected {EXPECTED_CHECKPOINT}")
+    meta = state.get("meta")
+    raw = meta.get("config") if isinstance(meta, dict) else None
+    if not isinstance(state.get("actor"), dict) or raw is None:
+        raise CheckpointError(f"{path} has the keys {sorted(map(str, state))}; expected {EXPECTED_CHECKPOINT}")
+    try:
+        train_cfg = json.loads(raw)
+        task = train_cfg["task"]["name"]
+    except (TypeError, ValueError, KeyError) as err:
+        raise CheckpointError(f"{path}: meta.config is not a training config with task.name ({err}); "
+                              f"expected {EXPECTED_CHECKPOINT}") from None
+    if task != "siglona":
+        raise CheckpointError(f"{path} was trained with task.name={task}, not siglona; expected "
+                              f"{EXPECTED_CHECKPOINT}")
+    ctrl = train_cfg["task"].get("controller", "default")
+    if controller is None and ctrl != "default" and not Path(str(ctrl)).is_file():
+        raise FileNotFoundError(
+            f"{path} was trained with the controller {ctrl}, which is not on this machine: pass "
+            "eval.controller=<file> (or eval.controller=default for the shipped one)")
+    return train_cfg
+
+
 @dataclass
 class EvalConfig:
     checkpoints: list = field(default_factory=list)
@@ -73,21 +126,29 @@ class EvalConfig:
     # One checkpoint's success can swing by tens of points between kept iterations at small
     # budgets, so that row is the one to compare between runs.
     average_checkpoints: bool = True
+    # Steps between progress lines (step / total, trials ended, elapsed seconds), printed and
+    # flushed so that they show in a log file too; each reads the count of ended trials (one
+    # host sync), which is also when a rollout whose trials all ended stops.
+    progress_every: int = 50
 
     def __post_init__(self):
         if self.runs <= 0 or self.trials <= 0:
             raise ValueError(f"eval.runs and eval.trials must be positive, got {self.runs}, {self.trials}")
+        if self.progress_every <= 0:
+            raise ValueError(f"eval.progress_every must be positive, got {self.progress_every}")
         if not self.objects:
             raise ValueError("eval.objects is empty")
 
 
 @torch.no_grad()
 def run_trials(env, policy, objects_per_world: torch.Tensor, max_steps: int, deterministic: bool = True,
-               check_every: int = 50) -> torch.Tensor:
+               check_every: int = 50, progress=None) -> torch.Tensor:
     """Run one trial per world; returns success (bool [num_worlds]) of each world's first episode.
 
     ``env`` writes ``"done"`` and ``"success"``; if its base env has ``fixed_objects``, the
-    worlds' objects are set from ``objects_per_world`` before the reset.
+    worlds' objects are set from ``objects_per_world`` before the reset. Every ``check_every``
+    steps (and after the last) the number of ended trials is read (one host sync): the rollout
+    stops once all ended, and ``progress(step, total_steps, ended, worlds)`` is called if given.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -99,7 +160,8 @@ def run_trials(env, policy, objects_per_world: torch.Tensor, max_steps: int, det
     finished = torch.zeros(n, dtype=torch.bool, device=env.device)
     success = torch.zeros(n, dtype=torch.bool, device=env.device)
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    for t in range(max_steps + 1):
+    total = max_steps + 1
+    for t in range(total):
         with set_exploration_type(mode):
             td = policy(td)
         step, td = env.step_and_maybe_reset(td)
@@ -107,8 +169,12 @@ def run_trials(env, policy, objects_per_world: torch.Tensor, max_steps: int, det
         succ = step["next", "success"].reshape(n)
         success |= done & succ & ~finished
         finished |= done
-        if (t + 1) % check_every == 0 and bool(finished.all()):  # a sync every check_every steps
-            break
+        if (t + 1) % check_every == 0 or t + 1 == total:
+            ended = int(finished.sum())  # a sync every check_every steps
+            if progress is not None:
+                progress(t + 1, total, ended, n)
+            if ended == n:
+                break
     return success
 
 
@@ -202,37 +268,45 @@ def load_policy_from_checkpoint(path: str | Path, env, device):
     return policy, parts, train_cfg, state
 
 
+def trial_env_config(train_cfg: dict, device: str, num_worlds: int, seed: int, perception=None,
+                     objects=None, objects_dir=None, controller: str | None = None, compile_task: bool = False):
+    """The config of an evaluation env from a checkpoint's training config: ``num_worlds`` worlds,
+    ``seed``, the given perception section (None: the training one), objects (one variant each;
+    None: the training objects) and controller (None: the training one); no curriculum, no
+    staggered starts (every trial a whole episode)."""
+    from omegaconf import OmegaConf
+
+    from siglona.config import to_container
+
+    tcfg = OmegaConf.create(train_cfg)
+    tcfg.device = device
+    tcfg.seed = int(seed)
+    tcfg.env.num_envs = int(num_worlds)
+    if perception is not None:
+        tcfg.perception = OmegaConf.create(to_container(perception))
+    if objects is not None:
+        tcfg.task.objects.names = list(objects)
+    tcfg.task.objects.variants = 1
+    if objects_dir:
+        tcfg.task.objects.objects_dir = str(objects_dir)
+    tcfg.task.asc.enabled = False
+    tcfg.task.stagger_start = False
+    tcfg.task.compile = bool(compile_task)
+    if controller is not None:
+        tcfg.task.controller = controller
+    return tcfg
+
+
 def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     """The evaluation env of table 1 for ``ckpt`` (its training config, with the evaluation's
     perception, objects, seed and controller; no curriculum, no staggered starts) and its actor:
     ``(env, policy, state, train_cfg)`` (``state``: the checkpoint as loaded)."""
-    from omegaconf import OmegaConf
-
-    from siglona.config import to_container
     from siglona.envs.pipeline import make_siglona_env
-    from siglona.checkpoint import load_checkpoint
 
-    meta = load_checkpoint(ckpt, map_location="cpu").get("meta", {})
-    if "config" not in meta:
-        raise ValueError(f"{ckpt} holds no training config (meta.config)")
-    tcfg = OmegaConf.create(json.loads(meta["config"]))
-    tcfg.device = device
-    tcfg.seed = ecfg.seed
-    tcfg.env.num_envs = num_worlds
-    tcfg.perception = OmegaConf.create(to_container(cfg.perception))
-    tcfg.task.objects.names = list(ecfg.objects)
-    tcfg.task.objects.variants = 1
-    if cfg.task.objects.get("objects_dir"):
-        tcfg.task.objects.objects_dir = cfg.task.objects.objects_dir
-    tcfg.task.asc.enabled = False
-    tcfg.task.stagger_start = False  # every trial a whole episode
-    tcfg.task.compile = bool(ecfg.compile_task)
-    if ecfg.controller is not None:
-        tcfg.task.controller = ecfg.controller
-    elif tcfg.task.controller != "default" and not Path(str(tcfg.task.controller)).is_file():
-        raise FileNotFoundError(
-            f"{ckpt} was trained with the controller {tcfg.task.controller}, which is not on this "
-            "machine: pass eval.controller=<file> (or eval.controller=default for the shipped one)")
+    train_cfg = check_checkpoint(ckpt, ecfg.controller)
+    tcfg = trial_env_config(train_cfg, device, num_worlds, ecfg.seed, perception=cfg.perception,
+                            objects=ecfg.objects, objects_dir=cfg.task.objects.get("objects_dir"),
+                            controller=ecfg.controller, compile_task=ecfg.compile_task)
     env = make_siglona_env(tcfg, device)
     policy, parts, train_cfg, state = load_policy_from_checkpoint(ckpt, env, device)
     for t in parts.make_primers() if parts.recurrent else []:
@@ -240,9 +314,52 @@ def trial_env(ckpt: Path, cfg, ecfg: EvalConfig, device: str, num_worlds: int):
     return env, policy, state, train_cfg
 
 
+def _write_atomic(path: Path, text: str):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_results(run_dir: Path, rows: dict, groups: dict, objects: list, ecfg: EvalConfig, perception: str,
+                  device: str, done: list, complete: bool, average: bool = True) -> tuple[str, dict]:
+    """Write ``table.md``, ``results.json`` and ``table.png`` of the rows evaluated so far (the
+    checkpoints of ``done``; ``complete`` once all are), with the rows of their means where
+    ``average``; returns ``(table, rows with those means)``. Each file is
+    replaced whole (written beside, then renamed), so a crash leaves the last complete one."""
+    rows = dict(rows)
+    averaged = average_checkpoints(rows, groups) if average else {}
+    for run, row in averaged.items():
+        rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
+    paper = dict(PAPER_TABLE1) if objects == list(TABLE1_OBJECTS) else None
+    table = format_table(rows, objects, paper)
+    if averaged:
+        table += ("\n\nRows \"mean of N checkpoints\": per object the mean of those checkpoints' means, "
+                  "± the std across them (not across runs).")
+    if not complete:
+        table += f"\n\nPartial: {len(done)} of {len(ecfg.checkpoints)} checkpoints evaluated."
+    _write_atomic(run_dir / "table.md", table + "\n")
+    _write_atomic(run_dir / "results.json", json.dumps(
+        {"objects": objects, "runs": ecfg.runs, "trials": ecfg.trials, "perception": perception,
+         "seed": ecfg.seed, "device": device, "checkpoints": list(map(str, ecfg.checkpoints)),
+         "evaluated": list(map(str, done)), "complete": complete, "rows": rows}, indent=2))
+    if not bar_chart(rows, objects, run_dir / "table.png"):
+        import warnings
+
+        warnings.warn("matplotlib is not installed: no table.png")
+    return table, rows
+
+
 def evaluate(cfg, run_dir: str | Path) -> dict:
     """Evaluate every checkpoint of ``cfg.eval.checkpoints``; write JSON, Markdown and PNG into
-    ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``."""
+    ``run_dir`` and return ``{row name: {object: {runs, mean, std}}}``.
+
+    Every checkpoint is checked (:func:`check_checkpoint`) before the first rollout. The files
+    are rewritten after each checkpoint, so the rows of those done stay on disk whatever a later
+    one does. A progress line goes to stdout every ``eval.progress_every`` steps.
+    """
+    import sys
+    import time
+
     from siglona.config import from_dict, to_container
     from siglona.runtime import apply_matmul_precision, resolve_device
 
@@ -252,6 +369,12 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     if not ecfg.checkpoints:
         raise ValueError("eval.checkpoints is empty: pass eval.checkpoints=[path/to/checkpoint.pt,...]")
     checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
+    for ckpt in checkpoints:  # and every file that is no SigLoMa checkpoint
+        check_checkpoint(ckpt, ecfg.controller)
+    if ecfg.wandb_table and "wandb" in cfg.logger.backends:
+        from siglona.rl.loggers import wandb_mode
+
+        wandb_mode(cfg.logger.get("wandb_mode"))  # a bad WANDB_MODE / logger.wandb_mode: its error now
     device = resolve_device(str(cfg.device))
     apply_matmul_precision(cfg, device)
     objects = list(ecfg.objects)
@@ -260,62 +383,64 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     per_world = trial_layout(n_obj, ecfg.trials, side)
     rows: dict[str, dict] = {}
     groups: dict[str, list[str]] = {}  # run name and seed -> its rows
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
-    bar = tqdm(total=len(ecfg.checkpoints) * ecfg.runs, unit="run") if tqdm else None
-    for ckpt in checkpoints:
-        env, policy, state, train_cfg = trial_env(ckpt, cfg, ecfg, device, side * n_obj * ecfg.trials)
-        max_steps = env.base_env.max_steps
-        succ = {o: [] for o in objects}
-        for r in range(0, ecfg.runs, side):
-            env.set_seed(ecfg.seed + r)
-            s = run_trials(env, policy, per_world, max_steps, ecfg.deterministic).view(side, n_obj, ecfg.trials).cpu()
-            for k in range(side):
-                for i, o in enumerate(objects):
-                    succ[o].append(s[k, i].numpy())
-            if bar is not None:
-                bar.update(side)
+    done: list = []
+    start = time.perf_counter()
+    n_ckpt = len(checkpoints)
+    for k, ckpt in enumerate(checkpoints, 1):
+        tag = f"[eval {k}/{n_ckpt} {ckpt}]"
+        print(f"{tag} building the env of {side * n_obj * ecfg.trials} worlds ({side} run(s) x {n_obj} "
+              f"objects x {ecfg.trials} trials), {time.perf_counter() - start:.0f} s", flush=True)
+        try:
+            env, policy, state, train_cfg = trial_env(ckpt, cfg, ecfg, device, side * n_obj * ecfg.trials)
+            max_steps = env.base_env.max_steps
+            succ = {o: [] for o in objects}
+            for r in range(0, ecfg.runs, side):
+                env.set_seed(ecfg.seed + r)
+                runs = f"run {r + 1}" if side == 1 else f"runs {r + 1}-{r + side}"
+
+                def progress(t, total, ended, n, runs=runs, tag=tag):
+                    print(f"{tag} {runs}/{ecfg.runs}: step {t}/{total}, {ended}/{n} trials ended, "
+                          f"{time.perf_counter() - start:.0f} s", flush=True)
+
+                s = run_trials(env, policy, per_world, max_steps, ecfg.deterministic, check_every=ecfg.progress_every,
+                               progress=progress).view(side, n_obj, ecfg.trials).cpu()
+                for j in range(side):
+                    for i, o in enumerate(objects):
+                        succ[o].append(s[j, i].numpy())
+        except Exception:
+            print(f"{tag} failed; the rows of the {len(done)} checkpoint(s) before it are in {run_dir}",
+                  file=sys.stderr, flush=True)
+            raise
         run = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
         name = f"{run} it{state['iteration']}" if "iteration" in state else run
         if name in rows:
             name = f"{name} [{ckpt}]"
         rows[name] = summarize({o: np.stack(v) for o, v in succ.items()})
         groups.setdefault(run, []).append(name)
+        done.append(ckpt)
         del env, state
-    if bar is not None:
-        bar.close()
-    averaged = average_checkpoints(rows, groups) if ecfg.average_checkpoints else {}
-    for run, row in averaged.items():
-        rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
-    paper = {k: v for k, v in PAPER_TABLE1.items()} if objects == list(TABLE1_OBJECTS) else None
-    table = format_table(rows, objects, paper)
-    if averaged:
-        table += ("\n\nRows \"mean of N checkpoints\": per object the mean of those checkpoints' means, "
-                  "± the std across them (not across runs).")
+        table, out = write_results(run_dir, rows, groups, objects, ecfg, cfg.perception.mode, device, done,
+                                   complete=k == n_ckpt, average=ecfg.average_checkpoints)
+        mean = np.mean([rows[name][o]["mean"] for o in objects])
+        print(f"{tag} done: {name}, mean success {mean:.1f} %, {time.perf_counter() - start:.0f} s; "
+              f"rows in {run_dir / 'results.json'}", flush=True)
+    rows = out
     print(f"\nsuccess % over {ecfg.runs} x {ecfg.trials} trials per object, perception={cfg.perception.mode}\n")
     print(table)
-    (run_dir / "table.md").write_text(table + "\n")
-    (run_dir / "results.json").write_text(json.dumps(
-        {"objects": objects, "runs": ecfg.runs, "trials": ecfg.trials, "perception": cfg.perception.mode,
-         "seed": ecfg.seed, "device": device, "checkpoints": list(map(str, ecfg.checkpoints)), "rows": rows},
-        indent=2))
-    if not bar_chart(rows, objects, run_dir / "table.png"):
-        import warnings
-
-        warnings.warn("matplotlib is not installed: no table.png")
-    if ecfg.wandb_table and "wandb" in cfg.logger.backends and cfg.logger.wandb_mode != "disabled":
+    if ecfg.wandb_table and "wandb" in cfg.logger.backends:
         try:
-            import wandb
+            from siglona.rl.loggers import init_wandb_run
 
-            run = wandb.init(project=cfg.logger.project, dir=str(run_dir), mode=cfg.logger.wandb_mode,
-                             job_type="eval", config={"eval": to_container(cfg.eval)})
-            tbl = wandb.Table(columns=["method"] + objects)
-            for name, res in rows.items():
-                tbl.add_data(name, *[res[o]["mean"] for o in objects])
-            run.log({"table1": tbl})
-            run.finish()
+            run = init_wandb_run(cfg.logger.get("wandb_mode"), project=cfg.logger.project, dir=str(run_dir),
+                                 job_type="eval", config={"eval": to_container(cfg.eval)})
+            if run is not None:
+                import wandb
+
+                tbl = wandb.Table(columns=["method"] + objects)
+                for name, res in rows.items():
+                    tbl.add_data(name, *[res[o]["mean"] for o in objects])
+                run.log({"table1": tbl})
+                run.finish()
         except Exception as err:  # pragma: no cover - wandb optional
             import warnings
 
