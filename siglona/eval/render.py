@@ -117,6 +117,31 @@ def rollout_states(env, policy, steps: int, deterministic: bool = True):
             yield qpos, pts.cpu().numpy(), sigma, step
 
 
+def add_points(scene, points_w: np.ndarray, rgba, size: float = 0.006):
+    """Append a sphere of radius ``size`` at each world point ``[K, 3]`` to an ``MjvScene`` (as many
+    as it has room for)."""
+    import mujoco as mj
+
+    for p in points_w:
+        if scene.ngeom >= scene.maxgeom:
+            break
+        g = scene.geoms[scene.ngeom]
+        mj.mjv_initGeom(g, mj.mjtGeom.mjGEOM_SPHERE, np.array([size, 0, 0]), np.asarray(p, dtype=np.float64),
+                        np.eye(3).flatten(), np.asarray(rgba, dtype=np.float32))
+        scene.ngeom += 1
+
+
+def camera_to_world(model, data, points_c: np.ndarray, camera: str = "ego") -> np.ndarray:
+    """Points ``[K, 3]`` in a camera's OpenCV frame (x right, y down, z forward, siglona's camera
+    convention) to the world frame, at the camera pose of ``data`` (after ``mj_forward``).
+    MuJoCo's camera frame looks along -z with y up: OpenCV's is that frame with y and z flipped."""
+    import mujoco as mj
+
+    cid = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA, camera)
+    R = data.cam_xmat[cid].reshape(3, 3) * np.array([1.0, -1.0, -1.0])  # flip the y and z columns
+    return np.asarray(points_c, dtype=np.float64) @ R.T + data.cam_xpos[cid]
+
+
 class RolloutRenderer:
     """Renders frames of one world from its state.
 
@@ -142,14 +167,7 @@ class RolloutRenderer:
         self.third = mujoco.Renderer(self.model, height, width)
 
     def _add_points(self, scene, points_w: np.ndarray, rgba, size: float = 0.006):
-        mj = self.mujoco
-        for p in points_w:
-            if scene.ngeom >= scene.maxgeom:
-                break
-            g = scene.geoms[scene.ngeom]
-            mj.mjv_initGeom(g, mj.mjtGeom.mjGEOM_SPHERE, np.array([size, 0, 0]), p.astype(np.float64),
-                            np.eye(3).flatten(), np.asarray(rgba, dtype=np.float32))
-            scene.ngeom += 1
+        add_points(scene, points_w, rgba, size)
 
     def frame(self, qpos: np.ndarray, object_points_w: np.ndarray | None = None,
               sigma_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
