@@ -182,7 +182,7 @@ def test_bad_algo_values_fail_naming_their_key(key, value, message):
     ("env.num_envs=abc", "env.num_envs must be a positive integer, got 'abc'"),
     ("+env.num_env=2", r"unknown key\(s\) env.num_env"),
     ("task.episode_s=-1", "task.episode_s must be a positive number of seconds"),
-    ("task.success_hold_s=7.0", r"task.success_hold_s must lie in \(0, task.episode_s"),
+    ("task.success_hold_s=0", "task.success_hold_s must be a positive number of seconds"),
     ("+task.compile=true", "task.compile is not a config key"),
     ("speed=fast", "speed must be one of auto, eager, got 'fast'"),
     ("device=gpu", "device='gpu' is not a torch device"),

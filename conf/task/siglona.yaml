@@ -19,7 +19,7 @@ objects:
   num_points: 1000        # surface samples per object
   objects_dir: null       # folder of the scanned items; null: $SIGLONA_OBJECTS, ../shared/objects of a checkout, else ~/.cache/siglona/objects (fetched on first use)
   vertical_prob: 0.01     # a cuboid / cylinder stands on end (else lies; scans and meshes keep their file's +z up)
-  random_up_axis: false   # true: graspables rest on a random face instead (the rule before the reference's)
+  random_up_axis: false   # true: graspables rest on a random face instead
   seed: 0
 spawn:
   ahead: [1.0, 3.0]

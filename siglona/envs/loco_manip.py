@@ -146,9 +146,8 @@ class LocoManipConfig:
             raise ValueError(f"num_envs must be positive, got {self.num_envs}")
         if not self.episode_s > 0:
             raise ValueError(f"task.episode_s must be a positive number of seconds, got {self.episode_s!r}")
-        if not 0 < self.success_hold_s < self.episode_s:
-            raise ValueError(f"task.success_hold_s must lie in (0, task.episode_s = {self.episode_s}), got "
-                             f"{self.success_hold_s!r}")
+        if not self.success_hold_s > 0:
+            raise ValueError(f"task.success_hold_s must be a positive number of seconds, got {self.success_hold_s!r}")
         if any(c <= 0 for c in self.action_clip) or self.action_bound_scale < 1.0:
             raise ValueError("task.action_clip must be positive and task.action_bound_scale >= 1")
         if self.success_end not in ("truncate", "terminate"):
