@@ -349,6 +349,18 @@ def close_distributed() -> None:
         dist.destroy_process_group()
 
 
+def _plot_curves(run_dir: Path) -> None:
+    """``curves.png`` beside the run's ``metrics.jsonl`` (success by task, reward terms, the
+    curriculum, against env steps and wall clock); a figure that fails is a warning, not an error."""
+    try:
+        from siglona.eval.curves import plot_run
+
+        if (run_dir / "metrics.jsonl").is_file():
+            plot_run(run_dir)
+    except Exception as err:  # noqa: BLE001 - the run's results are saved already
+        warnings.warn(f"{run_dir / 'curves.png'} not drawn: {type(err).__name__}: {err}")
+
+
 def _exit_on(signum: int | None) -> None:
     """Leave with the signal that stopped training, as if it had not been caught."""
     if signum is not None:
@@ -418,6 +430,8 @@ def train(cfg, run_dir: str | Path):
     finally:
         if logger is not None:
             logger.close()
+        if rank == 0:
+            _plot_curves(run_dir)
     if str(cfg.task.name) == "locomotion" and rank == 0:
         from siglona.envs.controller import save_controller
 
