@@ -13,6 +13,7 @@ from .encoders import (
 from .normalizer import ObsNormalizer, RunningMeanVar, norm_key
 from .policy import (
     DEFAULT_POLICY_CFG,
+    PolicyConfig,
     DISTRIBUTIONS,
     ActorHead,
     BoundedTanhNormal,
@@ -28,6 +29,7 @@ __all__ = [
     "ENCODERS",
     "DISTRIBUTIONS",
     "DEFAULT_POLICY_CFG",
+    "PolicyConfig",
     "ActorHead",
     "BoundedTanhNormal",
     "EncoderModule",

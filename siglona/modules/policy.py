@@ -63,6 +63,7 @@ Using the parts in PPO:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -96,6 +97,7 @@ from .tcn import TCN
 
 __all__ = [
     "DEFAULT_POLICY_CFG",
+    "PolicyConfig",
     "DISTRIBUTIONS",
     "PolicyParts",
     "build_policy",
@@ -112,27 +114,63 @@ CRITIC_FEATURE_KEY = "critic_feature"
 ACTOR_HIDDEN_KEY = "actor_gru_hidden"
 CRITIC_HIDDEN_KEY = "critic_gru_hidden"
 
-DEFAULT_POLICY_CFG: dict[str, Any] = {
-    "encoder": "tcn",
-    "actor_hidden": [512, 256, 128],
-    "critic_hidden": [512, 256, 128],
-    "activation": "elu",
-    "tcn": {"channels": [32, 32, 32], "kernel_size": 5, "dropout": 0.1, "convs_per_block": 2, "impl": "auto"},
-    "mlp_encoder_hidden": [128, 32],
-    "short_encoder_hidden": [],
-    "gru": {"hidden_size": 32, "num_layers": 1, "backend": "scan"},
-    "distribution": "tanh_normal",
-    "init_std": 1.0,
-    "obs_keys": {
-        "proprio": "proprio",
-        "short": "sigma_short",
-        "long": "sigma_long",
-        "critic": ["critic_obs"],
-        "flat": ["policy_obs"],
-    },
-    "normalize_obs": True,
-    "normalizer": {"eps": 1e-6, "clip": None},
-}
+@dataclass
+class TCNConfig:
+    channels: list = field(default_factory=lambda: [32, 32, 32])
+    kernel_size: int = 5
+    dropout: float = 0.1
+    convs_per_block: int = 2
+    # how the TCN computes (the same network): auto, conv, gemm or last (siglona.modules.TCN); a
+    # constructor argument for tests and benchmarks, not a config key
+    impl: str = "auto"
+
+
+@dataclass
+class GRUConfig:
+    hidden_size: int = 32
+    num_layers: int = 1
+    # torchrl GRUModule's recurrent_backend for sequences: scan (resets by masking, no host reads,
+    # compilable) or pad (split at resets, cuDNN); a constructor argument, not a config key
+    backend: str = "scan"
+
+
+@dataclass
+class ObsKeysConfig:
+    # each a key: a string or a list of strings (a nested key)
+    proprio: Any = "proprio"
+    short: Any = "sigma_short"
+    long: Any = "sigma_long"
+    critic: Any = field(default_factory=lambda: ["critic_obs"])
+    flat: Any = field(default_factory=lambda: ["policy_obs"])
+
+
+@dataclass
+class NormalizerConfig:
+    eps: float = 1e-6
+    clip: float | None = None
+
+
+@dataclass
+class PolicyConfig:
+    """The ``policy`` config group (keys in the module docstring); every value is checked when
+    the config is made (:func:`resolve_policy_cfg` turns it into the builder's dict)."""
+
+    encoder: str = "tcn"
+    actor_hidden: list = field(default_factory=lambda: [512, 256, 128])
+    critic_hidden: list = field(default_factory=lambda: [512, 256, 128])
+    activation: str = "elu"
+    tcn: TCNConfig = field(default_factory=TCNConfig)
+    mlp_encoder_hidden: list = field(default_factory=lambda: [128, 32])
+    short_encoder_hidden: list = field(default_factory=list)
+    gru: GRUConfig = field(default_factory=GRUConfig)
+    distribution: str = "tanh_normal"
+    init_std: float = 1.0
+    obs_keys: ObsKeysConfig = field(default_factory=ObsKeysConfig)
+    normalize_obs: bool = True
+    normalizer: NormalizerConfig = field(default_factory=NormalizerConfig)
+
+    def __post_init__(self):
+        _validate(dataclasses.asdict(self))
 
 
 # ---------------------------------------------------------------------------------------
@@ -153,35 +191,18 @@ def _to_plain(cfg: Any) -> Any:
     return cfg
 
 
-def _merge(defaults: Mapping, user: Mapping, path: str = "") -> dict:
-    out = copy.deepcopy(dict(defaults))
-    for k, v in user.items():
-        name = f"{path}{k}"
-        if k not in defaults:
-            raise ValueError(f"policy cfg: unknown key {name!r}; known keys: {sorted(defaults)}")
-        if isinstance(defaults[k], Mapping):
-            if v is None:
-                continue
-            if not isinstance(v, Mapping):
-                raise ValueError(f"policy cfg: {name!r} must be a mapping, got {v!r}")
-            out[k] = _merge(defaults[k], v, f"{name}.")
-        else:
-            out[k] = v
-    return out
-
-
 def _check_sizes(cfg: Mapping, name: str, allow_empty: bool = True) -> list[int]:
     path = name.split(".")
     value = cfg
     for p in path:
         value = value[p]
     if not isinstance(value, (list, tuple)):
-        raise ValueError(f"policy cfg: {name!r} must be a list of positive ints, got {value!r}")
+        raise ValueError(f"{name!r} must be a list of positive ints, got {value!r}")
     if not allow_empty and not value:
-        raise ValueError(f"policy cfg: {name!r} must not be empty")
+        raise ValueError(f"{name!r} must not be empty")
     for i, v in enumerate(value):
         if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise ValueError(f"policy cfg: {name}[{i}] must be a positive int, got {v!r}")
+            raise ValueError(f"{name}[{i}] must be a positive int, got {v!r}")
     return [int(v) for v in value]
 
 
@@ -189,7 +210,7 @@ def _check_pos_int(cfg: Mapping, name: str) -> int:
     a, b = name.split(".") if "." in name else (name, None)
     v = cfg[a] if b is None else cfg[a][b]
     if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-        raise ValueError(f"policy cfg: {name!r} must be a positive int, got {v!r}")
+        raise ValueError(f"{name!r} must be a positive int, got {v!r}")
     return int(v)
 
 
@@ -198,7 +219,7 @@ def _as_key(value: Any, name: str) -> NestedKey:
         return value
     if isinstance(value, (list, tuple)) and value and all(isinstance(v, str) for v in value):
         return unravel_key(tuple(value))
-    raise ValueError(f"policy cfg: {name!r} must be a key (a string or a list of strings), got {value!r}")
+    raise ValueError(f"{name!r} must be a key (a string or a list of strings), got {value!r}")
 
 
 def _as_key_list(value: Any, name: str) -> list[NestedKey]:
@@ -207,20 +228,32 @@ def _as_key_list(value: Any, name: str) -> list[NestedKey]:
     if isinstance(value, str):
         return [value]
     if not isinstance(value, (list, tuple)):
-        raise ValueError(f"policy cfg: {name!r} must be a list of keys, got {value!r}")
+        raise ValueError(f"{name!r} must be a list of keys, got {value!r}")
     return [_as_key(v, f"{name}[{i}]") for i, v in enumerate(value)]
 
 
 def resolve_policy_cfg(cfg: Any) -> dict:
-    """Merges ``cfg`` over :data:`DEFAULT_POLICY_CFG` and validates it (ValueError naming the key)."""
-    user = _to_plain(cfg) if cfg is not None else {}
-    if not isinstance(user, Mapping):
-        raise ValueError(f"policy cfg must be a mapping, got {type(cfg).__name__}")
-    c = _merge(DEFAULT_POLICY_CFG, user)
+    """The builder's dict of ``cfg`` (a :class:`PolicyConfig`, a mapping or an OmegaConf node over
+    the defaults), validated: a ValueError naming the key (``policy.tcn.kernal``) otherwise."""
+    from siglona.config import from_dict
+
+    if not isinstance(cfg, PolicyConfig):
+        user = _to_plain(cfg) if cfg is not None else {}
+        if not isinstance(user, Mapping):
+            raise ValueError(f"policy cfg must be a mapping, got {type(cfg).__name__}")
+        groups = {f.name for f in dataclasses.fields(PolicyConfig) if dataclasses.is_dataclass(f.type)
+                  or f.name in ("tcn", "gru", "obs_keys", "normalizer")}
+        cfg = from_dict(PolicyConfig, {k: v for k, v in user.items() if not (k in groups and v is None)}, "policy")
+    return _validate(dataclasses.asdict(cfg))
+
+
+def _validate(c: dict) -> dict:
+    """Checks the builder's dict ``c`` (ValueError naming the key) and turns its keys into
+    tensordict keys; returns it."""
     if c["encoder"] not in ENCODERS:
-        raise ValueError(f"policy cfg: 'encoder' must be one of {ENCODERS}, got {c['encoder']!r}")
+        raise ValueError(f"'encoder' must be one of {ENCODERS}, got {c['encoder']!r}")
     if c["distribution"] not in DISTRIBUTIONS:
-        raise ValueError(f"policy cfg: 'distribution' must be one of {DISTRIBUTIONS}, got {c['distribution']!r}")
+        raise ValueError(f"'distribution' must be one of {DISTRIBUTIONS}, got {c['distribution']!r}")
     for name in ("actor_hidden", "critic_hidden", "short_encoder_hidden"):
         _check_sizes(c, name)
     _check_sizes(c, "tcn.channels", allow_empty=False)
@@ -228,23 +261,23 @@ def resolve_policy_cfg(cfg: Any) -> dict:
     for name in ("tcn.kernel_size", "tcn.convs_per_block", "gru.hidden_size", "gru.num_layers"):
         _check_pos_int(c, name)
     if c["gru"]["backend"] not in GRU_BACKENDS:
-        raise ValueError(f"policy cfg: 'gru.backend' must be one of {GRU_BACKENDS}, got {c['gru']['backend']!r}")
+        raise ValueError(f"'gru.backend' must be one of {GRU_BACKENDS}, got {c['gru']['backend']!r}")
     if c["tcn"]["impl"] not in TCN.IMPLS:
-        raise ValueError(f"policy cfg: 'tcn.impl' must be one of {TCN.IMPLS}, got {c['tcn']['impl']!r}")
+        raise ValueError(f"'tcn.impl' must be one of {TCN.IMPLS}, got {c['tcn']['impl']!r}")
     d = c["tcn"]["dropout"]
     if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.0 <= d < 1.0:
-        raise ValueError(f"policy cfg: 'tcn.dropout' must be in [0, 1), got {d!r}")
+        raise ValueError(f"'tcn.dropout' must be in [0, 1), got {d!r}")
     s = c["init_std"]
     if isinstance(s, bool) or not isinstance(s, (int, float)) or not s > 0:
-        raise ValueError(f"policy cfg: 'init_std' must be > 0, got {s!r}")
+        raise ValueError(f"'init_std' must be > 0, got {s!r}")
     e = c["normalizer"]["eps"]
     if isinstance(e, bool) or not isinstance(e, (int, float)) or not e > 0:
-        raise ValueError(f"policy cfg: 'normalizer.eps' must be > 0, got {e!r}")
+        raise ValueError(f"'normalizer.eps' must be > 0, got {e!r}")
     cl = c["normalizer"]["clip"]
     if cl is not None and (isinstance(cl, bool) or not isinstance(cl, (int, float)) or not cl > 0):
-        raise ValueError(f"policy cfg: 'normalizer.clip' must be > 0 or null, got {cl!r}")
+        raise ValueError(f"'normalizer.clip' must be > 0 or null, got {cl!r}")
     if not isinstance(c["normalize_obs"], bool):
-        raise ValueError(f"policy cfg: 'normalize_obs' must be a bool, got {c['normalize_obs']!r}")
+        raise ValueError(f"'normalize_obs' must be a bool, got {c['normalize_obs']!r}")
     ok = c["obs_keys"]
     ok["proprio"] = _as_key(ok["proprio"], "obs_keys.proprio")
     ok["short"] = _as_key(ok["short"], "obs_keys.short")
@@ -252,9 +285,13 @@ def resolve_policy_cfg(cfg: Any) -> dict:
     ok["critic"] = _as_key_list(ok["critic"], "obs_keys.critic")
     ok["flat"] = _as_key_list(ok["flat"], "obs_keys.flat")
     if c["encoder"] == "flat" and not ok["flat"]:
-        raise ValueError("policy cfg: 'obs_keys.flat' must not be empty for encoder 'flat'")
+        raise ValueError("'obs_keys.flat' must not be empty for encoder 'flat'")
     return c
 
+
+
+# the builder's dict of the defaults
+DEFAULT_POLICY_CFG: dict[str, Any] = dataclasses.asdict(PolicyConfig())
 
 # ---------------------------------------------------------------------------------------
 # shapes
@@ -480,7 +517,7 @@ def build_policy(
         critic_keys = base + critic_extra
     for keys in (actor_keys, critic_keys):
         if len(set(keys)) != len(keys):
-            raise ValueError(f"policy cfg: 'obs_keys' lists a key twice: {keys}")
+            raise ValueError(f"'obs_keys' lists a key twice: {keys}")
 
     # --- normaliser ------------------------------------------------------------------------
     normalizer = None
