@@ -7,6 +7,8 @@ clear error that names its full path (``task.commands.vx_range``), never silentl
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -89,6 +91,36 @@ def _check_type(value, types: tuple, path: str) -> None:
         raise ConfigError(f"{path} must be {names}, got {value!r}")
 
 
+_RANGE = re.compile(r"^(ordered )?(?:([\[(])\s*(-?[\d.e+-]+|-inf)\s*,\s*(-?[\d.e+-]+|inf)\s*([\])])|(>=|>)\s*(-?[\d.e+-]+))$")
+
+
+def check_range(value, spec: str, path: str) -> None:
+    """Raise ConfigError unless ``value`` (a number, or each number of a tuple or list) lies in
+    ``spec``: ``"> 0"``, ``">= 0"``, ``"[0, 1]"``, ``"(0, 1]"``, ...; ``"ordered ..."`` also asks a
+    pair to be (low, high). Non-finite numbers never pass. None passes (an optional value unset)."""
+    m = _RANGE.match(spec)
+    if m is None:  # pragma: no cover - a programming error in a RANGES table
+        raise ValueError(f"bad range spec {spec!r} for {path}")
+    ordered, lb, lo, hi, rb, op, bound = m.groups()
+    if value is None:
+        return
+    values = list(value) if isinstance(value, (tuple, list)) else [value]
+    for v in values:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if ok and op is not None:
+            ok = v >= float(bound) if op == ">=" else v > float(bound)
+        elif ok:
+            lo_f, hi_f = float(lo), float(hi)
+            ok = (v >= lo_f if lb == "[" else v > lo_f) and (v <= hi_f if rb == "]" else v < hi_f)
+        if not ok:
+            verb = "be" if op is not None else "lie in"
+            raise ConfigError(f"{path} must {verb} {spec.removeprefix('ordered ')}"
+                              f"{' (each value)' if len(values) > 1 or isinstance(value, (tuple, list)) else ''}"
+                              f", got {value!r}")
+    if ordered and (len(values) != 2 or values[0] > values[1]):
+        raise ConfigError(f"{path} must be a (low, high) pair with low <= high, got {value!r}")
+
+
 def from_dict(cls, data: Mapping | None, path: str = ""):
     """Instantiate dataclass ``cls`` from ``data``, recursing into dataclass-typed fields.
 
@@ -122,6 +154,10 @@ def from_dict(cls, data: Mapping | None, path: str = ""):
             kwargs[name] = tuple(value)
         else:
             kwargs[name] = value
+    # the ranges of the class's numbers (its RANGES table: field -> spec of check_range)
+    for name, spec in getattr(cls, "RANGES", {}).items():
+        if name in kwargs:
+            check_range(kwargs[name], spec, f"{path}.{name}" if path else name)
     try:
         return cls(**kwargs)
     except (ValueError, KeyError, TypeError) as err:

@@ -181,10 +181,17 @@ def test_bad_algo_values_fail_naming_their_key(key, value, message):
 @pytest.mark.parametrize("override, message", [
     ("env.num_envs=abc", "env.num_envs must be a positive integer, got 'abc'"),
     ("+env.num_env=2", r"unknown key\(s\) env.num_env"),
-    ("task.episode_s=-1", "task.episode_s must be a positive number of seconds"),
-    ("task.success_hold_s=0", "task.success_hold_s must be a positive number of seconds"),
+    ("task.episode_s=-1", "task.episode_s must be > 0, got -1"),
+    ("task.success_hold_s=0", "task.success_hold_s must be > 0, got 0"),
     ("+task.compile=true", "task.compile is not a config key"),
     ("speed=fast", "speed must be one of auto, eager, got 'fast'"),
+    ("task.spawn.ahead=[3.0,1.0]", r"task.spawn.ahead must be a \(low, high\) pair with low <= high"),
+    ("task.asc.s_thresh=2", r"task.asc.s_thresh must lie in \(0, 1\], got 2"),
+    ("task.reward.sigma=0", "task.reward.sigma must be > 0, got 0"),
+    ("task.randomization.friction=[-1,2]", r"task.randomization.friction must be >= 0 \(each value\)"),
+    ("perception.noise.drop_prob=1.0", r"perception.noise.drop_prob must lie in \[0, 1\)"),
+    ("env.sim.decimation=0", "task.sim.decimation must be >= 1"),
+    ("task.episode_s=nan", "task.episode_s must be > 0, got nan"),
     ("device=gpu", "device='gpu' is not a torch device"),
 ])
 def test_bad_run_values_fail_naming_their_key(override, message):

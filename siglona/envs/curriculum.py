@@ -18,6 +18,10 @@ INIT_UNIFORM, INIT_NEAR, INIT_REPLAY = 0, 1, 2
 
 @dataclass
 class ASCConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"s_thresh": "(0, 1]", "lam": ">= 0", "near_start": "[0, 1]", "near_end": "[0, 1]",
+              "fail_start": "[0, 1]", "fail_end": "[0, 1]", "success_ema": "(0, 1]", "replay_size": ">= 1"}
+
     enabled: bool = True
     s_thresh: float = 0.15
     lam: float = 5.0

@@ -22,6 +22,10 @@ from .sim import SimConfig, WarpSim
 @dataclass
 class RandomizationConfig:
     """Per-episode domain randomisation (uniform ranges; ``enabled=False`` turns all off)."""
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"friction": "ordered >= 0", "restitution": "ordered [0, 1]",
+              "added_mass": "ordered [-inf, inf]", "com_shift": "ordered [-inf, inf]"}
+
 
     enabled: bool = True
     friction: tuple[float, float] = (0.3, 2.0)
@@ -43,6 +47,9 @@ class RandomizationConfig:
 @dataclass
 class InitConfig:
     """Initial state of an episode."""
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"joint_scale": "ordered > 0", "xy_range": ">= 0", "lin_vel": ">= 0", "ang_vel": ">= 0"}
+
 
     joint_scale: tuple[float, float] = (0.8, 1.2)  # multiplies the default joint positions
     xy_range: float = 0.0
@@ -310,6 +317,11 @@ class Go2:
 @dataclass
 class ProprioConfig:
     """Scales and noise of the low-level controller's observation frame (uniform noise)."""
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"ang_vel_scale": "> 0", "joint_vel_scale": "> 0", "command_scale": "> 0",
+              "noise_ang_vel": ">= 0", "noise_gravity": ">= 0", "noise_joint_pos": ">= 0",
+              "noise_joint_vel": ">= 0", "history": ">= 1"}
+
 
     ang_vel_scale: float = 0.25
     joint_vel_scale: float = 0.05

@@ -36,6 +36,9 @@ from .view import reset_view
 
 @dataclass
 class RewardConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"sigma": "> 0", "k": ">= 0"}
+
     sigma: float = 0.04
     k: float = 1.0
     use_hint: bool = True
@@ -55,6 +58,10 @@ class RewardConfig:
 
 @dataclass
 class SpawnConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"ahead": "ordered > 0", "aside": "ordered [-inf, inf]", "release_prob": "[0, 1]",
+              "near_xy_noise": ">= 0", "near_yaw_noise": ">= 0"}
+
     ahead: tuple[float, float] = (1.0, 3.0)
     aside: tuple[float, float] = (-1.0, 1.0)
     release_prob: float = 0.4
@@ -65,6 +72,9 @@ class SpawnConfig:
 
 @dataclass
 class CameraRandomization:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"pos": ">= 0", "rot_deg": ">= 0"}
+
     enabled: bool = True
     pos: tuple[float, float, float] = (0.02, 0.005, 0.02)       # +- m, x y z
     rot_deg: tuple[float, float, float] = (0.5, 2.0, 0.5)       # +- deg, roll pitch yaw
@@ -72,6 +82,9 @@ class CameraRandomization:
 
 @dataclass
 class ObsNoiseConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"lin_vel": ">= 0", "ang_vel": ">= 0", "gravity": ">= 0"}
+
     enabled: bool = True
     lin_vel: float = 0.1
     ang_vel: float = 0.1
@@ -80,6 +93,10 @@ class ObsNoiseConfig:
 
 @dataclass
 class LocoManipConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"num_envs": ">= 1", "episode_s": "> 0", "success_hold_s": "> 0", "action_clip": "> 0",
+              "action_bound_scale": ">= 1", "min_gravity_z": "[-1, 1]", "controller_obs_size": ">= 1"}
+
     num_envs: int = 4096
     device: str = "cuda"
     episode_s: float = 6.0
@@ -144,10 +161,6 @@ class LocoManipConfig:
     def __post_init__(self):
         if self.num_envs <= 0:
             raise ValueError(f"num_envs must be positive, got {self.num_envs}")
-        if not self.episode_s > 0:
-            raise ValueError(f"task.episode_s must be a positive number of seconds, got {self.episode_s!r}")
-        if not self.success_hold_s > 0:
-            raise ValueError(f"task.success_hold_s must be a positive number of seconds, got {self.success_hold_s!r}")
         if any(c <= 0 for c in self.action_clip) or self.action_bound_scale < 1.0:
             raise ValueError("task.action_clip must be positive and task.action_bound_scale >= 1")
         if self.success_end not in ("truncate", "terminate"):

@@ -25,6 +25,10 @@ COMMAND_NAMES = ("v_x", "v_y", "w_z", "pitch")
 
 @dataclass
 class CommandConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"v_x": "ordered [-inf, inf]", "v_y": "ordered [-inf, inf]", "w_z": "ordered [-inf, inf]",
+              "pitch": "ordered [-inf, inf]", "zero_prob": "[0, 1]", "resample_s": "ordered > 0"}
+
     v_x: tuple[float, float] = (-0.5, 1.0)
     v_y: tuple[float, float] = (-0.5, 0.5)
     w_z: tuple[float, float] = (-1.0, 1.0)
@@ -61,6 +65,11 @@ DEFAULT_REWARD_WEIGHTS = {
 
 @dataclass
 class LocomotionConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"num_envs": ">= 1", "episode_s": "> 0", "action_scale": "> 0", "tracking_sigma": "> 0",
+              "pitch_sigma": "> 0", "air_time_target": ">= 0", "soft_joint_limit": "(0, 1]",
+              "push_interval_s": "> 0", "push_vel": ">= 0", "min_gravity_z": "[-1, 1]"}
+
     num_envs: int = 4096
     device: str = "cuda"
     episode_s: float = 20.0

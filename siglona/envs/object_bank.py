@@ -60,6 +60,9 @@ ENTRY_KEYS = ("path", "scale", "container", "name")
 
 @dataclass
 class ObjectSetConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"variants": ">= 1", "num_points": ">= 1", "vertical_prob": "[0, 1]"}
+
     # named mix of entries (MIXES: paper, procedural, none); `names` are added to it
     mix: str = "paper"
     # the user's entries: registry names, mesh files, folders, {path:, scale:, container:, name:}

@@ -23,12 +23,19 @@ from siglona.speed import EAGER, SpeedPlan, plan_for
 
 @dataclass
 class SigmaConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"alpha_range": "ordered > 0", "min_visible": ">= 1"}
+
     alpha_range: tuple[float, float] = (1.0, 1.5)
     min_visible: int = 10
 
 
 @dataclass
 class NoiseConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"scale_std": ">= 0", "rot_std": ">= 0", "max_delay_s": ">= 0", "drop_prob": "[0, 1)",
+              "refresh_steps": "ordered >= 1"}
+
     enabled: bool = True
     scale_std: float = 0.1
     rot_std: float = 0.1
@@ -40,6 +47,9 @@ class NoiseConfig:
 
 @dataclass
 class BlindSpotConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"sigma": ">= 0", "d_max": ">= 0"}
+
     enabled: bool = True
     sigma: float = 0.01
     d_max: float = 0.10
@@ -47,6 +57,9 @@ class BlindSpotConfig:
 
 @dataclass
 class MeasurementConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"period": ">= 1", "latency": ">= 0"}
+
     period: int = 10   # steps between detections (5 Hz at 50 Hz control)
     latency: int = 10  # steps of detector latency (200 ms)
     random_phase: bool = True
@@ -54,6 +67,9 @@ class MeasurementConfig:
 
 @dataclass
 class HistoryConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"short_len": ">= 1", "long_len": ">= 1", "long_stride": ">= 1"}
+
     short_len: int = 5
     long_len: int = 10
     long_stride: int = 10
@@ -156,8 +172,8 @@ def make_siglona_env(cfg, device: str, controller=None, speed: SpeedPlan | None 
                   compile_controller=speed.compile_controller, masked_reset=speed.masked_reset,
                   warp_perception=speed.warp_perception)
     lcfg = from_dict(LocoManipConfig, kwargs, "task")
+    pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")  # every config error before the env is built
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
-    pcfg = from_dict(PerceptionConfig, cfg.perception, "perception")
     ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), speed=speed)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
     env.sync_free_reset = speed.sync_free_reset

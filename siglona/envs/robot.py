@@ -34,6 +34,9 @@ CALF_BODIES = ("FL_calf", "FR_calf", "RL_calf", "RR_calf")
 @dataclass
 class CameraConfig:
     """Ego-centric camera: pose in the base frame and pinhole intrinsics (facts sheet)."""
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"pitch_deg": "[-90, 90]", "width": ">= 1", "height": ">= 1", "fx": "> 0", "fy": "> 0"}
+
 
     pos: tuple[float, float, float] = (0.305, 0.017, 0.128)
     pitch_deg: float = 33.0
@@ -48,6 +51,10 @@ class CameraConfig:
 @dataclass
 class RobotConfig:
     """What :func:`build_go2_spec` adds to the menagerie model."""
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"timestep": "> 0", "kp": "> 0", "kd": ">= 0", "start_height": "> 0", "gripper_aperture": "> 0",
+              "gripper_mass": ">= 0", "floor_friction": ">= 0"}
+
 
     entry: str = "go2_mjx"
     timestep: float = 0.005

@@ -30,6 +30,9 @@ BATCHED_FIELDS = ("geom_friction", "geom_solref", "body_mass", "body_ipos")
 
 @dataclass
 class SimConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"nworld": ">= 1", "decimation": ">= 1", "nconmax": ">= 1", "njmax": ">= 1", "max_qvel": "> 0"}
+
     nworld: int = 4096
     device: str = "cuda"
     decimation: int = 4

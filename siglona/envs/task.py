@@ -36,6 +36,12 @@ TASK_NAMES = ("short", "long", "release")
 
 @dataclass
 class TaskGeometryConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"aperture": "> 0", "offset_short": ">= 0", "offset_long": ">= 0", "offset_release": ">= 0",
+              "hint_distance": ">= 0", "nominal_base_height": "> 0",
+              "pitch_limit": "(0, 1.5707963267948966]", "w_pos": ">= 0", "w_rot": ">= 0",
+              "success_bounds": "> 0", "failure_bounds": "> 0"}
+
     aperture: float = 0.12
     offset_short: float = 0.05
     offset_long: float = 0.07

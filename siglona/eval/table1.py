@@ -72,6 +72,9 @@ def check_checkpoint(path: str | Path, controller: str | None = None) -> dict:
 
 @dataclass
 class EvalConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"runs": ">= 1", "trials": ">= 1", "progress_every": ">= 1"}
+
     checkpoints: list = field(default_factory=list)
     objects: list = field(default_factory=lambda: list(TABLE1_OBJECTS))
     runs: int = 3

@@ -23,6 +23,9 @@ WANDB_ENV_MODES = WANDB_MODES + ("dryrun", "run", "shared")
 
 @dataclass
 class LoggerConfig:
+    # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
+    RANGES = {"video_every": ">= 0", "video_fps": ">= 1"}
+
     backends: list = field(default_factory=lambda: ["csv", "wandb"])
     project: str = "siglona"
     # wandb's mode where WANDB_MODE is unset; null: pass none (wandb's own default, online).
