@@ -109,9 +109,15 @@ class ControlledGo2:
         self._command = CompiledOrEager(self._command_eager, "speed=auto", "controller step", mode)
 
     def fell(self) -> torch.Tensor:
+        return self.fell_and_diverged()[0]
+
+    def fell_and_diverged(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Worlds that fell (base contact, tilted, or a diverged physics state) and, of them, those
+        whose physics diverged (bool [num_envs] each)."""
         base_contact = self.go2.contacts()["base"]
         tilted = self.go2.projected_gravity[:, 2] > self.min_gravity_z
-        return base_contact | tilted | self.go2.diverged()
+        diverged = self.go2.diverged()
+        return base_contact | tilted | diverged, diverged
 
 
 class IdealTracker:
@@ -175,3 +181,7 @@ class IdealTracker:
 
     def fell(self) -> torch.Tensor:
         return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+
+    def fell_and_diverged(self) -> tuple[torch.Tensor, torch.Tensor]:
+        fell = self.fell()
+        return fell, torch.zeros_like(fell)  # no physics to diverge

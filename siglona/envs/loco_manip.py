@@ -551,7 +551,7 @@ class LocoManipEnv(BatchedEnv):
         s = self._state(view)
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
         succeeded = self.hold >= self.hold_steps
-        fell = self.base.fell()
+        fell, diverged = self.base.fell_and_diverged()
         if self.cfg.success_end == "terminate":
             terminated = succeeded | fell
         else:
@@ -562,7 +562,10 @@ class LocoManipEnv(BatchedEnv):
                  out_of_fov=~s["visible"])
         terms = torch.stack([R.REWARD_TERMS[k](s, self.cfg.reward) * w
                              for k, w in self.reward_weights.items()], -1)
-        terms = torch.nan_to_num(terms, nan=0.0, posinf=0.0, neginf=0.0)
+        # a world whose physics diverged this step ends as a fall with no reward: its state (an
+        # angular velocity of 1e5 rad/s, say) would give a return of -1e11, whose advantage and
+        # value error would dominate the whole batch's update
+        terms = torch.where(diverged.unsqueeze(-1), 0.0, torch.nan_to_num(terms, nan=0.0, posinf=0.0, neginf=0.0))
         self.ep_terms += terms
         self.last_action.copy_(action)
         done = terminated | truncated

@@ -1,0 +1,36 @@
+"""A world whose physics diverges ends as a fall with zero reward: its exploded state never
+reaches PPO as a reward of -1e11."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.needs_go2
+def test_a_diverged_world_falls_with_zero_reward():
+    from hydra import compose, initialize_config_dir
+
+    from siglona.envs.pipeline import make_siglona_env
+    from siglona.speed import EAGER
+
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=["+experiment=siglona", "device=cpu", "env.num_envs=4",
+                                           "task.stagger_start=false", "task.objects.mix=procedural",
+                                           "task.objects.variants=1"])
+    env = make_siglona_env(cfg, "cpu", speed=EAGER)
+    td = env.reset()
+    sim = env.base_env.base.go2.sim
+    max_qvel = sim.cfg.max_qvel
+    qvel = sim.qvel.clone()
+    qvel[1] = 100.0 * max_qvel  # world 1 explodes; |qvel| stays beyond max_qvel through the step
+    sim.qvel.copy_(qvel)
+    td["action"] = torch.zeros(4, 4)
+    out = env.step(td)["next"]
+    reward, terminated = out["reward"].squeeze(-1), out["terminated"].squeeze(-1)
+    assert bool(sim.diverged()[1]) and terminated[1] and reward[1] == 0.0
+    # the others step on: a reward of the paper's terms (nonzero) and no termination
+    others = torch.tensor([0, 2, 3])
+    assert not terminated[others].any() and (reward[others] != 0).all() and reward[others].abs().max() < 1.0
