@@ -302,7 +302,8 @@ class LocomotionEnv(BatchedEnv):
             "terminated": terminated,
         }
         terms = torch.stack([REWARD_TERMS[k](self, state) * w for k, w in self.reward_weights.items()], -1)
-        terms = torch.nan_to_num(terms, nan=0.0, posinf=0.0, neginf=0.0)
+        # a diverged world ends with no reward: its exploded state's terms would dwarf the batch's
+        terms = torch.where(diverged.unsqueeze(-1), 0.0, torch.nan_to_num(terms, nan=0.0, posinf=0.0, neginf=0.0))
         reward = terms.sum(-1)
         self.ep_terms += terms
         self.air_time.masked_fill_(feet, 0.0)
