@@ -163,7 +163,9 @@ def from_dict(cls, data: Mapping | None, path: str = ""):
     except (ValueError, KeyError, TypeError) as err:
         if isinstance(err, ConfigError):
             raise
-        raise ConfigError(f"{path or cls.__name__}: {err}") from err
+        where = path or cls.__name__
+        message = str(err).strip("'\"")
+        raise ConfigError(message if message.startswith(where) else f"{where}: {message}") from err
 
 
 def check_positive(section: Mapping, keys: typing.Iterable[str], path: str):

@@ -64,3 +64,26 @@ def git_commit() -> str:
         return "unknown"
 
 
+
+
+def input_errors_as_one_line(fn):
+    """Run ``fn`` (an entry point); an error in what the user gave (a config value, a checkpoint
+    or object file, a missing file) is printed as one line naming it, and the process exits with
+    status 2. ``HYDRA_FULL_ERROR=1`` shows the traceback instead."""
+    import functools
+    import sys
+
+    from siglona.checkpoint import CheckpointError
+    from siglona.envs.scans import ScanError
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (ConfigError, CheckpointError, ScanError, FileNotFoundError) as err:
+            if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                raise
+            print(f"siglona: error: {err}", file=sys.stderr, flush=True)
+            sys.exit(2)
+
+    return run
