@@ -2,12 +2,12 @@
 cloud in the camera frame and the count of its visible points) and the Sigma Points' weighted
 moments, at ``--nworld`` clouds of ``--points`` points.
 
-Rows: the compiled torch step (what ``env.warp_perception=false`` runs; eager on the CPU unless
-``--compile``), the package's Warp kernels (``siglona.envs.view.reset_view``,
+Rows: the compiled torch step (what a speed plan without ``warp_perception`` runs; eager on the CPU
+unless ``--compile``), the package's Warp kernels (``siglona.envs.view.reset_view``,
 ``siglona.transforms.masked.moment_sums``: ``slices(points)`` threads a cloud, 16 for 1000 points,
-what ``env.warp_perception=true`` runs), and the same kernels with ``--threads`` threads a cloud
+what the plan's ``warp_perception`` runs), and the same kernels with ``--threads`` threads a cloud
 (their ``threads`` argument), to see whether fewer atomic adds into a cloud's sums pay: ``CHUNK``
-in ``siglona/transforms/_masked.py`` sets the default (points a thread). Each row
+in ``siglona/transforms/masked.py`` sets the default (points a thread). Each row
 gives ms a call (median of ``--iters``), its ratio to the torch row, the cloud's bytes read or
 written per second, and its largest difference to the torch row's result.
 

@@ -6,16 +6,20 @@ one batch, GAE included) it prints wall-clock per call, the GPU kernel time insi
 GPU's busy share (kernel time / wall: far below 100 % means the region waits on launches and
 Python, not on arithmetic), kernel launches per call, and the top ops by time. Run on a GPU:
 
-    python benchmarks/profile_iteration.py --num-envs 16384 [--compile] [--json out.json]
+    python benchmarks/profile_iteration.py --num-envs 16384 [--speed auto|eager] [--json out.json]
+
+``--speed`` is the run's speed plan (``auto``, the default: what training runs on this device;
+``eager``: every part eagerly, in float32).
 
 Each region's kernels are also summed by kind: the physics (the Warp kernels of the region
 ``physics``, ``decimation`` x ``mjw.step`` of the bench's own model, which the ratio of
-``siglona.bench`` divides by), other Warp kernels (the partial reset's, ``env.masked_reset``'s),
-Triton (``torch.compile``'d code) and the rest (ATen, cuBLAS, copies): the kernels that are not
-physics are what a collection at 0.6x of the physics may add. ``--json`` keeps every kernel of every
-region (name, launches and ms per call). With ``algo.cudagraph_rollout`` the graphed rollout is
-the collector that training makes (``PPO.make_collector``: the policy compiled under
-``algo.compile_policy``, as the bench's ``_compile`` rows do).
+``siglona.bench`` divides by), other Warp kernels (the partial reset's, the masked reset's and the
+Warp perception's), Triton (``torch.compile``'d code) and the rest (ATen, cuBLAS, copies): the
+kernels that are not physics are what a collection at 0.6x of the physics may add. ``--json`` keeps
+every kernel of every region (name, launches and ms per call). Under the plan's
+``cudagraph_rollout`` the graphed rollout is the collector that training makes
+(``Trainer.make_collector``, its policy call compiled under the plan's ``compile_policy``); under
+its ``cudagraph_update`` the update's row says whether its graph was captured.
 """
 
 from __future__ import annotations
@@ -85,36 +89,40 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--num-envs", type=int, default=None)
-    ap.add_argument("--compile", action="store_true", help="algo.compile=true for the update")
+    ap.add_argument("--speed", choices=("auto", "eager"), default="auto",
+                    help="the speed plan (auto: what training runs on this device)")
     ap.add_argument("--controller", default="default")
     ap.add_argument("--json", default=None)
     ap.add_argument("--top", type=int, default=8)
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                    help="config overrides, e.g. task.compile=false matmul_precision=highest")
+                    help="config overrides, e.g. perception=kf5hz matmul_precision=highest")
     args = ap.parse_args(argv)
     from hydra import compose, initialize_config_dir
 
     from siglona.config import from_dict, to_container
-    from siglona.modules import build_policy
-    from siglona.rl.ppo import PPO, PPOConfig
     from siglona.envs.pipeline import make_env
+    from siglona.modules import build_policy
+    from siglona.rl.ppo import PPOConfig
+    from siglona.rl.trainer import Trainer
     from siglona.runtime import apply_matmul_precision
+    from siglona.speed import plan_for
 
     dev = args.device
     n = args.num_envs or (16384 if torch.device(dev).type == "cuda" else 32)
     with initialize_config_dir(str(ROOT / "conf"), version_base=None):
-        cfg = compose("config", [f"device={dev}", f"env.num_envs={n}", "+experiment=siglona",
+        cfg = compose("config", [f"device={dev}", f"env.num_envs={n}", "+experiment=siglona", f"speed={args.speed}",
                                  f"task.controller={args.controller}", "logger.backends=[csv]", *args.set])
     apply_matmul_precision(cfg, dev)  # as training does (TF32 on CUDA by default)
-    env = make_env(cfg, dev)
+    plan = plan_for(cfg, dev)
+    env = make_env(cfg, dev, speed=plan)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in parts.primers:
         env.append_transform(t)
     parts.actor.to(dev), parts.critic.to(dev)
     algo = from_dict(PPOConfig, cfg.algo, "algo")
-    algo.compile = args.compile
-    ppo = PPO(env, parts, algo, run_dir=tempfile.mkdtemp(), progress=False)
-    ppo._train_mode(False)  # collection runs without dropout (PPO._update switches to train and back)
+    trainer = Trainer(env, parts, algo, speed=plan, run_dir=tempfile.mkdtemp(), progress=False)
+    ppo = trainer.algo
+    ppo._train_mode(False)  # collection runs without dropout (PPO.update switches to train and back)
     state = {"td": env.reset()}
     actor = ppo.rollout_policy
 
@@ -134,7 +142,7 @@ def main(argv=None):
             td = actor(loop["td"])
             _, loop["td"] = env.step_and_maybe_reset(td)
 
-    def partial_reset():  # the collector step's partial reset alone (every step with env.sync_free_reset)
+    def partial_reset():  # the collector step's partial reset alone (every step under the plan's sync_free_reset)
         with torch.no_grad():
             env.maybe_reset(loop["td"].clone(False))
 
@@ -146,20 +154,20 @@ def main(argv=None):
                                            break_when_any_done=False, tensordict=env.reset())
 
     def update():
-        ppo._update(rollout["batch"].clone())
+        ppo.update(rollout["batch"].clone())
 
     def gae():  # the part of the update before its minibatches (eager, also with the update graph)
         with torch.no_grad():
             ppo._advantages(rollout["batch"].clone())
 
-    def warm_update():  # algo.cudagraph_update: the eager warm-up, then the capture and its first replay
+    def warm_update():  # the plan's cudagraph_update: the eager warm-up, then the capture and its first replay
         for _ in range(ppo.update_graph.warmup + 1):
             update()
         return "captured" if ppo.update_graph.captured else "capture failed: eager"
 
     graphed = {}
 
-    def collect_graphed():  # algo.cudagraph_rollout: one replay of the captured batch
+    def collect_graphed():  # the plan's cudagraph_rollout: one replay of the captured batch
         graphed["col"].next_batch()
 
     from siglona.envs.robot import RobotConfig, build_go2_model
@@ -179,21 +187,22 @@ def main(argv=None):
                ("collector step, resets", collector_step, 10), ("partial reset", partial_reset, 10),
                (f"rollout of {algo.steps_per_env} steps", collect, 2), ("GAE (one batch)", gae, 3),
                ("PPO update (one batch)", update, 2)]
-    if algo.cudagraph_update:  # the label says whether the graph was captured (known after the rollout)
+    if plan.cudagraph_update:  # the label says whether the graph was captured (known after the rollout)
         regions[-1] = (None, update, 2)
-    if algo.cudagraph_rollout:
+    if plan.cudagraph_rollout:
         from siglona.rl.graphed import GraphedCollector
 
-        col = graphed["col"] = ppo.make_collector()  # as training collects (algo.compile_policy too)
+        col = graphed["col"] = trainer.make_collector()  # as training collects (its policy call compiled too)
         assert isinstance(col, GraphedCollector)
         for _ in range(col.warmup + 1):  # the eager warm-up, then the capture and its first replay
             col.next_batch()
         state_graph = "captured" if col.captured else "capture failed: eager"
         regions.append((f"graphed rollout ({state_graph})", collect_graphed, 5))
     name = torch.cuda.get_device_name(dev) if torch.device(dev).type == "cuda" else "cpu"
-    out = {"device": name, "num_envs": n, "compile": args.compile, "overrides": args.set, "regions": {}}
+    out = {"device": name, "num_envs": n, "speed": args.speed, "plan": plan.summary(), "overrides": args.set,
+           "regions": {}}
     extra = f", {' '.join(args.set)}" if args.set else ""
-    print(f"siglona profile on {name}, {n} worlds, compile={args.compile}{extra}")
+    print(f"siglona profile on {name}, {n} worlds, speed={args.speed} ({plan.summary()}){extra}")
     print(f"{'region':<26}{'wall ms':>10}{'GPU kernel ms':>15}{'GPU busy':>10}{'launches':>10}")
     for label, fn, calls in regions:
         if label is None:

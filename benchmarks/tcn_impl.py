@@ -1,4 +1,4 @@
-"""Time the two computations of the SigLoMa TCN (``policy.tcn.impl``) and TF32 on one device.
+"""Time the computations of the SigLoMa TCN (``TCN(impl=...)``) and TF32 on one device.
 
 ``python benchmarks/tcn_impl.py [--device cuda] [--batch 32768] [--json out.json]``
 
@@ -93,7 +93,7 @@ def main(argv=None):
     print("| row | forward ms | x | forward + backward ms | x |\n|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['row']} | {r['fwd_ms']:.3f} | {r['fwd_x']:.2f} | {r['fwd_bwd_ms']:.3f} | {r['fwd_bwd_x']:.2f} |")
-    # at the default matmul_precision (high), eager: what policy.tcn.impl should pick here
+    # at the default matmul_precision (high), eager: what the TCN's impl="auto" should pick here
     eager = [r for r in rows if r["row"].startswith("tcn") and r["row"].endswith(", high")]
     best = min(eager, key=lambda r: r["fwd_bwd_ms"] + r["fwd_ms"])
     print(f"fastest eager TCN at matmul_precision=high (forward + training step): {best['row']}")

@@ -1,27 +1,31 @@
-"""The SigLoMa pipeline (Go2, transforms, sync-free partial resets) built from the Hydra config
-on the CPU and rolled with fixed actions: the same run under two configs, step by step."""
+"""The SigLoMa pipeline (Go2, transforms, partial resets) built from the Hydra config on the CPU
+and rolled with fixed actions: the same run under two configs or two speed plans, step by step."""
 
 from pathlib import Path
 
 import torch
 
+from _plans import SYNC_FREE
+
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
-def siglona_envs(overrides_per_env, num_envs: int, episode_s: float) -> list:
-    """One CPU SigLoMa env per override list: short staggered episodes, one object variant,
-    sync-free partial resets."""
+def siglona_envs(overrides_per_env, num_envs: int, episode_s: float, speeds=None) -> list:
+    """One CPU SigLoMa env per override list, each in the form of its speed plan (``speeds``, one
+    per env; default: sync-free partial resets, everything else eager): short staggered episodes,
+    one object variant."""
     from hydra import compose, initialize_config_dir
 
     from siglona.envs.pipeline import make_env
 
+    speeds = [SYNC_FREE] * len(overrides_per_env) if speeds is None else list(speeds)
     envs = []
-    for extra in overrides_per_env:
+    for extra, speed in zip(overrides_per_env, speeds, strict=True):
         with initialize_config_dir(config_dir=CONF, version_base="1.3"):
             cfg = compose("config", overrides=[
                 "device=cpu", f"env.num_envs={num_envs}", "task.objects.variants=1", f"task.episode_s={episode_s}",
-                "task.stagger_start=true", "env.sync_free_reset=true", *extra])
-        envs.append(make_env(cfg, "cpu"))
+                "task.stagger_start=true", *extra])
+        envs.append(make_env(cfg, "cpu", speed=speed))
     return envs
 
 

@@ -27,7 +27,7 @@ def _batch(rank: int):
         return env.rollout(6, parts.actor, break_when_any_done=False, auto_reset=True)
 
 
-def _ppo(env_n: int, run_dir):
+def _ppo(env_n: int, shift: float = 0.0):
     from test_training import PointMass
 
     from siglona.modules import build_policy
@@ -36,22 +36,22 @@ def _ppo(env_n: int, run_dir):
     torch.manual_seed(0)
     env = PointMass(n=env_n)
     parts = build_policy(POLICY, env.action_spec, observation_spec=env.observation_spec)
+    with torch.no_grad():  # another initialisation than the other ranks'
+        for p in parts.actor.parameters():
+            p.add_(shift)
     cfg = PPOConfig(steps_per_env=6, num_minibatches=1, epochs=1, normalize_advantage=False, lr=1e-2,
                     max_grad_norm=0.5)
-    return PPO(env, parts, cfg, run_dir=run_dir, progress=False), parts
+    return PPO(parts, cfg, env_n, "cpu"), parts
 
 
 def _worker(rank, world, tmp):
     dist.init_process_group("gloo", init_method=f"file://{tmp}/pg", rank=rank, world_size=world)
     torch.set_num_threads(1)
-    ppo, parts = _ppo(8, Path(tmp) / f"r{rank}")
-    if rank == 1:  # different local init: the trainer must broadcast rank 0's weights
-        with torch.no_grad():
-            for p in parts.actor.parameters():
-                p.add_(1.0)
-    ppo2, _ = _ppo(8, Path(tmp) / f"x{rank}")  # rebuilt after the change: broadcast happens here
-    ppo2._update(_batch(rank))
-    torch.save({"actor": ppo2.actor.state_dict(), "critic": ppo2.critic.state_dict()}, f"{tmp}/rank{rank}.pt")
+    # rank 1 starts from other weights: PPO broadcasts rank 0's when it is built
+    ppo, _ = _ppo(8, shift=1.0 if rank == 1 else 0.0)
+    assert ppo.world_size == 2
+    ppo.update(_batch(rank))
+    torch.save({"actor": ppo.actor.state_dict(), "critic": ppo.critic.state_dict()}, f"{tmp}/rank{rank}.pt")
     from siglona.rl.trainer import close_distributed
 
     close_distributed()
@@ -61,11 +61,11 @@ def test_two_ranks_equal_one_process_on_the_union(tmp_path):
     mp.spawn(_worker, args=(2, str(tmp_path)), nprocs=2, join=True)
     r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     r1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
-    ref_ppo, _ = _ppo(16, tmp_path / "ref")
+    ref_ppo, _ = _ppo(16)
     union = torch.cat([_batch(0), _batch(1)], dim=0)
-    ref_ppo._update(union)
+    ref_ppo.update(union)
     ref = {"actor": ref_ppo.actor.state_dict(), "critic": ref_ppo.critic.state_dict()}
-    init, _ = _ppo(16, tmp_path / "init")
+    init, _ = _ppo(16)
     moved = False
     for net in ("actor", "critic"):
         for k, v in ref[net].items():

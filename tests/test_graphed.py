@@ -15,6 +15,7 @@ from siglona.rl.graphed import (GraphedCollector, Identity, _get, _StateHandOver
 
 from _dummy_env import requires_cuda
 from _graph_env import graph_test_env
+from _plans import EAGER, SYNC_FREE
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -161,12 +162,12 @@ def test_sync_debug_shows_libraries_of_an_env_inside_a_folder_named_torch():
 def test_sync_free_resets_merge_without_tensordicts_where():
     """tensordict's ``where(pad=0)`` makes each pad a host scalar, a host-to-device copy that waits
     for the GPU (and breaks a CUDA graph capture): the sync-free reset merges without it, compiled
-    or not, and its rollout is the one through ``where``."""
+    or not, and its rollout is the one of the eager plan's TorchRL partial reset, through ``where``."""
     from tensordict import TensorDictBase
 
-    env, actor = _build(["task.compile_reset=false"])
+    env, actor = _build(speed=SYNC_FREE)
     assert not env.compile_reset_merge
-    ref_env, ref_actor = _build(["task.compile_reset=false", "env.sync_free_reset=false"])
+    ref_env, ref_actor = _build(speed=EAGER)
     where = TensorDictBase.where
     calls = []
 
@@ -191,17 +192,19 @@ def test_sync_free_resets_merge_without_tensordicts_where():
         assert torch.equal(a[key], b[key]), key
 
 
-def _build(extra=(), with_parts=False):
+def _build(extra=(), with_parts=False, speed=SYNC_FREE):
+    """The CPU SigLoMa env of 16 worlds in the form of ``speed`` with the policy's primers, and its
+    actor (or all its parts)."""
     from siglona.config import to_container
-    from siglona.modules import build_policy
     from siglona.envs.pipeline import make_siglona_env
+    from siglona.modules import build_policy
 
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=[
             "device=cpu", "env.num_envs=16", "logger.backends=[csv]", "task.objects.variants=1", "+experiment=siglona",
             # 0.1 s episodes with staggered starts: worlds finish (and reset) at every step
-            "task.base=ideal", "task.episode_s=0.1", "task.stagger_start=true", "env.sync_free_reset=true", *extra])
-    env = make_siglona_env(cfg, "cpu")
+            "task.base=ideal", "task.episode_s=0.1", "task.stagger_start=true", *extra])
+    env = make_siglona_env(cfg, "cpu", speed=speed)
     torch.manual_seed(0)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in parts.primers:
@@ -210,23 +213,23 @@ def _build(extra=(), with_parts=False):
     return (env, parts) if with_parts else (env, parts.actor)
 
 
-@pytest.mark.parametrize("extra", [["perception.history.compile=false"], ["perception.history.compile=true"],
-                                   ["perception=kf5hz"], ["env.masked_reset=true"]],
-                         ids=["sim50", "sim50-history-compiled", "kf5hz", "sim50-masked-reset"])
-def test_rollouts_with_the_hand_over_equal_a_plain_loop(extra):
+@pytest.mark.parametrize("extra,speed", [([], SYNC_FREE), ([], SYNC_FREE.replace(compile_perception=True)),
+                                         (["perception=kf5hz"], SYNC_FREE), ([], SYNC_FREE.replace(masked_reset=True))],
+                         ids=["sim50", "sim50-perception-compiled", "kf5hz", "sim50-masked-reset"])
+def test_rollouts_with_the_hand_over_equal_a_plain_loop(extra, speed):
     """Three batches of the collector's eager rollout (the state handed back into the tensors of
-    the batch before, as a replay needs) against 24 steps of a plain loop, bitwise; and the
-    batch has the keys of TorchRL's Collector."""
+    the batch before, as a replay needs) against 24 steps of a plain loop, bitwise, with the
+    perception transforms eager or compiled; and the batch has the keys of TorchRL's Collector."""
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    env, actor = _build(extra)
+    env, actor = _build(extra, speed=speed)
     torch.manual_seed(1)
     col = GraphedCollector(env, actor, 8, graph=False)
     got = [col.next_batch().clone() for _ in range(3)]
     assert got[0].shape == (16, 8)
 
-    env2, actor2 = _build(extra)
+    env2, actor2 = _build(extra, speed=speed)
     torch.manual_seed(1)
     td, outs = env2.reset(), []
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
@@ -242,7 +245,7 @@ def test_rollouts_with_the_hand_over_equal_a_plain_loop(extra):
         for key in part.keys(True, True):
             assert torch.equal(batch[key], part[key]), (i, key)
 
-    env3, actor3 = _build(extra)
+    env3, actor3 = _build(extra, speed=speed)
     torchrl_batch = next(iter(Collector(env3, actor3, frames_per_batch=16 * 8, total_frames=-1, device="cpu",
                                         trust_policy=True, auto_register_policy_transforms=False,
                                         track_traj_ids=False)))
@@ -335,8 +338,8 @@ def test_a_dict_of_tensors_replaced_by_the_rollout_turns_the_graph_off():
 
 
 def test_graphed_collection_refuses_what_a_graph_cannot_run():
-    env, actor = _build(["env.sync_free_reset=false"])
-    with pytest.raises(ValueError, match="env.sync_free_reset=true"):
+    env, actor = _build(speed=EAGER)
+    with pytest.raises(ValueError, match="needs partial resets without host reads"):
         GraphedCollector(env, actor, 4, graph=False)
     env.sync_free_reset = True
     with pytest.raises(ValueError, match="needs a CUDA device"):
@@ -345,48 +348,91 @@ def test_graphed_collection_refuses_what_a_graph_cannot_run():
         GraphedCollector(env, actor, 4, graph=False, warmup=1)
 
 
-def test_ppo_checks_the_graphed_rollout_options():
-    from siglona.modules import build_policy  # noqa: F401 - the env's policy parts come from _build
-    from siglona.rl.ppo import PPO, PPOConfig
+def test_the_plan_and_the_trainer_refuse_a_graphed_rollout_that_cannot_run():
+    from siglona.config import ConfigError
+    from siglona.rl.ppo import PPOConfig
+    from siglona.rl.trainer import Trainer
 
-    env, actor = _build()
-
-    class Parts:
-        pass
-
-    parts = Parts()
-    parts.actor, parts.critic, parts.normalizer, parts.recurrent = actor, actor, None, False
-    with pytest.raises(ValueError, match="leave algo.cudagraph_policy false"):
-        PPO(env, parts, PPOConfig(cudagraph_rollout=True, cudagraph_policy=True), progress=False)
-    with pytest.raises(ValueError, match="cudagraph_rollout needs a CUDA device"):
-        PPO(env, parts, PPOConfig(cudagraph_rollout=True), progress=False)
+    with pytest.raises(ConfigError, match="cudagraph_rollout needs sync_free_reset"):
+        EAGER.replace(cudagraph_rollout=True)
+    graphed = SYNC_FREE.replace(cudagraph_rollout=True)
+    env, parts = _build(with_parts=True)
+    with pytest.raises(ValueError, match="needs a CUDA device, the env is on cpu"):
+        Trainer(env, parts, PPOConfig(), speed=graphed, progress=False)
     env.sync_free_reset = False
-    with pytest.raises(ValueError, match="set env.sync_free_reset=true"):
-        PPO(env, parts, PPOConfig(cudagraph_rollout=True), progress=False)
+    with pytest.raises(ValueError, match="needs partial resets without host reads"):
+        Trainer(env, parts, PPOConfig(), speed=graphed, progress=False)
+    parts.recurrent = True
+    with pytest.raises(ValueError, match="cudagraph_rollout is for feed-forward policies"):
+        Trainer(env, parts, PPOConfig(), speed=graphed, progress=False)
 
 
-def test_ppo_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
-    """PPO.train with the collector that algo.cudagraph_rollout makes (here without a graph, on
-    the CPU): GAE, the update and the observation statistics take its batches as TorchRL's."""
-    from siglona.rl.ppo import PPO, PPOConfig
+def _graphed_trainer(run_dir, speed, iterations):
+    from siglona.rl.ppo import PPOConfig
+    from siglona.rl.trainer import Trainer
 
     env, parts = _build(with_parts=True)
-    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, max_iterations=3, compile=False), run_dir=tmp_path,
-              progress=False)
+    return env, Trainer(env, parts, PPOConfig(steps_per_env=4, max_iterations=iterations), speed=speed,
+                        run_dir=run_dir, progress=False)
+
+
+def test_trainer_trains_on_the_graphed_collectors_batches(tmp_path, monkeypatch):
+    """Trainer.train with the collector of the plan's cudagraph_rollout (here without a graph, on
+    the CPU): GAE, the update and the observation statistics take its batches as TorchRL's."""
+    env, trainer = _graphed_trainer(tmp_path, SYNC_FREE, 3)
     made = []
 
     def graphed_collector():
-        made.append(GraphedCollector(env, ppo.rollout_policy, ppo.cfg.steps_per_env, graph=False))
+        made.append(GraphedCollector(env, trainer.algo.rollout_policy, trainer.cfg.steps_per_env, graph=False))
         return made[-1]
 
-    monkeypatch.setattr(ppo, "make_collector", graphed_collector)
-    before = [p.detach().clone() for p in ppo.loss.parameters()]
+    monkeypatch.setattr(trainer, "make_collector", graphed_collector)
+    before = [p.detach().clone() for p in trainer.algo.loss.parameters()]
     logs = {}
-    ppo.train(on_iteration=lambda p, l: logs.update(l))
-    assert made and made[0].batches == 3 and ppo.iteration == 3
+    trainer.train(on_iteration=lambda t, l: logs.update(l))
+    assert made and made[0].batches == 3 and trainer.iteration == 3
     assert logs["frames"] == 3 * 16 * 4 and all(torch.isfinite(torch.tensor(v)) for k, v in logs.items()
                                                  if isinstance(v, float))
-    assert any(not torch.equal(a, b.detach()) for a, b in zip(before, ppo.loss.parameters()))
+    assert any(not torch.equal(a, b.detach()) for a, b in zip(before, trainer.algo.loss.parameters()))
+
+
+def test_a_capture_that_fails_falls_back_with_one_warning(tmp_path, monkeypatch):
+    """Training under the plan's cudagraph_rollout whose capture fails (a stand-in that raises, as
+    a capture does on an op it cannot record; the CUDA device check skipped on this CPU): one
+    warning that names the error, after the two warm-up batches, then eager collection, and the
+    same weights as training on the collector without a graph (no batch skipped or doubled)."""
+    import warnings
+
+    import siglona.rl.graphed as graphed
+
+    check = graphed.check_graphable
+    monkeypatch.setattr(graphed, "check_graphable", lambda env, graph=True: check(env, graph=False))
+
+    def capture(self):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    monkeypatch.setattr(GraphedCollector, "_capture", capture)
+    _, trainer = _graphed_trainer(tmp_path / "fails", SYNC_FREE.replace(cudagraph_rollout=True), 4)
+    made = []
+    make = trainer.make_collector
+    monkeypatch.setattr(trainer, "make_collector", lambda: made.append(make()) or made[-1])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.train()
+    said = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    assert len(said) == 1, said
+    assert "RuntimeError: operation not permitted when stream is capturing" in said[0]
+    assert said[0].endswith("collecting eagerly")
+    (col,) = made
+    assert isinstance(col, GraphedCollector) and not col.graph_enabled and not col.captured
+    assert trainer.iteration == 4
+
+    env, ref = _graphed_trainer(tmp_path / "eager", SYNC_FREE, 4)
+    monkeypatch.setattr(ref, "make_collector",
+                        lambda: GraphedCollector(env, ref.algo.rollout_policy, 4, graph=False))
+    ref.train()
+    for (name, a), b in zip(ref.algo.loss.state_dict().items(), trainer.algo.loss.state_dict().values()):
+        assert torch.equal(a, b), name
 
 
 def _within_eager_spread(batches: dict, parted: int = 0) -> tuple[list, dict]:
@@ -458,8 +504,8 @@ def test_the_replay_check_passes_the_eager_spread_and_names_the_worlds_off():
 def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception, between):  # pragma: no cover - CUDA only
     """Two collectors from the same seeds: eager batches against graph replays (batches 3-5;
     1-2 are the warm-up), every key within the GPU's own run-to-run spread, with resets at every
-    step; with ``env.masked_reset=true`` too (the reset's view and Sigma Points in Warp kernels
-    that skip the worlds not reset), and with ``env.warp_perception=true`` (the step's as well).
+    step; with the plan's ``masked_reset`` too (the reset's view and Sigma Points in Warp kernels
+    that skip the worlds not reset), and with its ``warp_perception`` (the step's as well).
     ``between``: after the first replay, a reset and 3 eager steps of the env outside the
     collector (as the profile runs), which rebind the transforms' state; the next replays must
     read what they left."""

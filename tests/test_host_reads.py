@@ -1,5 +1,6 @@
 """Host reads of the step path, found on the CPU (siglona.hostsync.HostReads), and the partial
-reset that needs none (env.sync_free_reset): the same rollouts as TorchRL's own partial reset."""
+reset that needs none (the speed plan's sync_free_reset): the same rollouts as TorchRL's own
+partial reset."""
 
 from pathlib import Path
 
@@ -8,6 +9,8 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from siglona.hostsync import HostReads
+
+from _plans import EAGER, SYNC_FREE
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -85,8 +88,8 @@ def test_sync_free_reset_gives_torchrl_rollouts_without_host_reads(mode):
 
     # 0.1 s episodes under staggered starts: some world is done at every step, so TorchRL's own
     # path resets at every step too and both draw the same random numbers
-    extra = ["task.base=ideal", f"perception={mode}", "task.episode_s=0.1", "task.stagger_start=true"]
-    plain, free = (make_siglona_env(_cfg(extra + [f"env.sync_free_reset={on}"]), "cpu") for on in ("false", "true"))
+    cfg = _cfg(["task.base=ideal", f"perception={mode}", "task.episode_s=0.1", "task.stagger_start=true"])
+    plain, free = (make_siglona_env(cfg, "cpu", speed=plan) for plan in (EAGER, SYNC_FREE))
     assert not plain.sync_free_reset and free.sync_free_reset
     ref = _rollout(plain, 12)
     assert ref["next", "done"].any(0).all(), "precondition: a world done at every step"
@@ -94,15 +97,15 @@ def test_sync_free_reset_gives_torchrl_rollouts_without_host_reads(mode):
     assert set(got.keys(True, True)) == set(ref.keys(True, True))
     for key in ref.keys(True, True):
         assert torch.equal(got[key], ref[key]), key
-    # the merge compiled (ResetMerge; task.compile_reset sets it) on either path: the same rollouts
-    for on in ("false", "true"):
-        env = make_siglona_env(_cfg(extra + [f"env.sync_free_reset={on}"]), "cpu")
+    # the merge compiled (ResetMerge; the plan's compile_reset sets it) on either path: the same rollouts
+    for plan in (EAGER, SYNC_FREE):
+        env = make_siglona_env(cfg, "cpu", speed=plan)
         env.compile_reset_merge = True
         got = _rollout(env, 12)
         assert env._reset_merge.fn.compiled is not None
         for key in ref.keys(True, True):
-            assert torch.equal(got[key], ref[key]), (on, key)
-        if on == "true":
+            assert torch.equal(got[key], ref[key]), (plan.summary(), key)
+        if plan.sync_free_reset:
             reads = _reads_of_steps(env, 6)
             assert reads.found == [], reads.report()
     # the reads: TorchRL's partial reset reads the device; the sync-free one reads nothing
@@ -122,9 +125,9 @@ def _reads_of_steps(env, steps):
 
 
 def test_sync_free_reset_without_a_done_world_changes_nothing():
-    from siglona.envs.pipeline import make_siglona_env, sync_free_reset
+    from siglona.envs.pipeline import make_siglona_env
 
-    env = make_siglona_env(_cfg(["task.base=ideal", "env.sync_free_reset=true", "task.stagger_start=false"]), "cpu")
+    env = make_siglona_env(_cfg(["task.base=ideal", "task.stagger_start=false"]), "cpu", speed=SYNC_FREE)
     td = env.reset()
     td.set("action", env.action_spec.zero())
     data, nxt = env.step_and_maybe_reset(td)
@@ -132,8 +135,6 @@ def test_sync_free_reset_without_a_done_world_changes_nothing():
     for key in nxt.keys(True, True):
         if key != "action":
             assert torch.equal(nxt[key], data["next", key]), key
-    with pytest.raises(ValueError, match="env.sync_free_reset"):
-        sync_free_reset(_cfg(["env.sync_free_reset=on"]))
 
 
 @pytest.mark.parametrize("experiment", ["siglona", "enc_gru"])
@@ -142,21 +143,24 @@ def test_collector_batch_of_the_sync_free_env_reads_nothing(experiment):
     (its step zeroes the hidden state at is_init without torchrl's ``is_init.any()``). Enc-GRU's
     PPO update: TorchRL's default ``pad`` backend reads at every sequence; ``scan`` never."""
     from siglona.config import from_dict, to_container
-    from siglona.modules import build_policy
     from siglona.envs.pipeline import make_siglona_env
-    from siglona.rl.ppo import PPO, PPOConfig
+    from siglona.modules import build_policy
+    from siglona.rl.ppo import PPOConfig
+    from siglona.rl.trainer import Trainer
 
-    cfg = _cfg([f"+experiment={experiment}", "task.base=ideal", "env.sync_free_reset=true", "task.episode_s=0.1",
+    cfg = _cfg([f"+experiment={experiment}", "task.base=ideal", "task.episode_s=0.1",
                 "algo.steps_per_env=4", "algo.epochs=1", "algo.num_minibatches=2"])
-    env = make_siglona_env(cfg, "cpu")
+    env = make_siglona_env(cfg, "cpu", speed=SYNC_FREE)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in parts.primers:
         env.append_transform(t)
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        ppo = PPO(env, parts, from_dict(PPOConfig, cfg.algo, "algo"), run_dir=tmp, progress=False)
-        batches = iter(ppo.make_collector())
+        trainer = Trainer(env, parts, from_dict(PPOConfig, cfg.algo, "algo"), speed=SYNC_FREE, run_dir=tmp,
+                          progress=False)
+        ppo = trainer.algo
+        batches = iter(trainer.make_collector())
         next(batches)
         with HostReads() as reads:
             batch = next(batches)
@@ -170,7 +174,7 @@ def test_collector_batch_of_the_sync_free_env_reads_nothing(experiment):
                 if hasattr(enc, "recurrent_backend"):
                     enc.recurrent_backend = backend
             with HostReads() as reads:
-                ppo._update(batch.clone())
+                ppo.update(batch.clone())
             # the recurrent path: the GRU module and the sequence splitting it calls
             in_gru[backend] = [r for r in reads.found if "rnn.py" in r.where or "value/utils.py" in r.where]
     assert len(in_gru["pad"]) > 0  # the reads this backend makes, found
@@ -182,7 +186,7 @@ def test_go2_and_locomotion_step_paths_read_nothing():
     from siglona.envs.pipeline import make_env
 
     for task in ("siglona", "locomotion"):
-        env = make_env(_cfg([f"task={task}", "env.num_envs=4", "env.sync_free_reset=true"], task == "siglona"), "cpu")
+        env = make_env(_cfg([f"task={task}", "env.num_envs=4"], task == "siglona"), "cpu", speed=SYNC_FREE)
         td = env.reset()
         td.set("action", env.action_spec.zero())
         _, td = env.step_and_maybe_reset(td)

@@ -81,7 +81,7 @@ def test_bad_config_is_one_clear_error():
 
 
 def test_compiled_go2_reset_equals_eager():
-    # Go2.compile_reset() (task.compile_reset): the standing state and the randomised model fields
+    # Go2.compile_reset() (the speed plan's compile_reset): the standing state and the randomised model fields
     # through torch.compile give the eager reset's state and fields, from the same draws
     from siglona.config import CompiledOrEager
 

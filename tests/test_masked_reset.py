@@ -1,5 +1,6 @@
-"""The reset's view and Sigma Points for the reset rows only (env.masked_reset): the Warp kernels
-against the torch computations, and the SigLoMa pipeline with them against the same without."""
+"""The reset's view and Sigma Points for the reset rows only (the speed plan's masked_reset) and the
+step's view and moments as Warp kernels (warp_perception): the kernels against the torch
+computations, and the SigLoMa pipeline with them against the same without."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from _dummy_env import no_host_sync, requires_cuda
+from _plans import SYNC_FREE
 from siglona.transforms import PinholeIntrinsics, SigmaPointTransform, compute_sigma_points, visibility_weights
 from siglona.transforms.masked import masked_moments
 from test_sigma_points import ellipsoid_clouds, np_sigma
@@ -113,12 +115,12 @@ def test_reset_view_kernel_matches_the_torch_view():
 
 
 def _same_rollouts(without, with_, seed):
-    """Two SigLoMa pipelines of 8 worlds with short staggered episodes (overrides ``without`` and
-    ``with_``), 14 steps each from the same seeds: every key of every step equal up to the
-    kernels' rounding. Returns the envs and the first run."""
+    """Two SigLoMa pipelines of 8 worlds with short staggered episodes, in the forms of the speed
+    plans ``without`` and ``with_``, 14 steps each from the same seeds: every key of every step
+    equal up to the kernels' rounding. Returns the envs and the first run."""
     from _pipeline_runs import assert_same_steps, roll, siglona_envs
 
-    envs = siglona_envs([without, with_], 8, 0.12)
+    envs = siglona_envs([[], []], 8, 0.12, speeds=[without, with_])
     runs = [roll(env, 14, seed=seed) for env in envs]
 
     def close(x, y, msg):
@@ -134,21 +136,13 @@ def _sigma_transform(env):
 
 
 def test_siglona_pipeline_with_masked_resets_gives_the_same_rollout():
-    # env.masked_reset=true: the same rollout as without it, through sync-free partial resets of
+    # the plan's masked_reset: the same rollout as without it, through sync-free partial resets of
     # one and of several worlds at a time
-    envs, run = _same_rollouts(["env.masked_reset=false"], ["env.masked_reset=true"], seed=2)
+    envs, run = _same_rollouts(SYNC_FREE, SYNC_FREE.replace(masked_reset=True), seed=2)
+    assert not envs[0].base_env.cfg.masked_reset and not _sigma_transform(envs[0]).masked_reset
     assert envs[1].base_env.cfg.masked_reset and _sigma_transform(envs[1]).masked_reset
     ends = [int(s["next", "done"].sum()) for s in run]
     assert any(e == 1 for e in ends) and any(e > 1 for e in ends), ends
-
-
-@pytest.mark.parametrize("key", ["masked_reset", "warp_perception"])
-def test_env_perception_kernel_options_bad_value(key):
-    from siglona.envs.loco_manip import LocoManipConfig
-
-    for bad in (1, "yes"):
-        with pytest.raises(ValueError, match=f"env.{key}"):
-            LocoManipConfig(**{key: bad})
 
 
 @requires_cuda
@@ -181,7 +175,7 @@ def test_masked_kernels_on_cuda_match_the_cpu_and_read_nothing_on_the_host():
 
 @pytest.mark.parametrize("uint8", [False, True])
 def test_reset_view_kernel_of_every_world_is_the_torch_view(uint8):
-    # env.warp_perception: the step's view, every world in the mask (the env's uint8 mask of ones)
+    # warp_perception: the step's view, every world in the mask (the env's uint8 mask of ones)
     from siglona.envs.rotations import quat_to_mat
     from siglona.envs.view import reset_view
 
@@ -234,11 +228,11 @@ def test_sigma_points_warp_step_bad_value():
 
 
 def test_siglona_pipeline_with_warp_perception_gives_the_same_rollout():
-    # env.warp_perception=true (with env.masked_reset): the same rollout as the torch step's,
+    # the plan's warp_perception (with masked_reset): the same rollout as the torch step's,
     # through steps and partial resets
-    envs, run = _same_rollouts(["env.masked_reset=true", "env.warp_perception=false"],
-                               ["env.masked_reset=true", "env.warp_perception=true"], seed=3)
+    masked = SYNC_FREE.replace(masked_reset=True)
+    envs, run = _same_rollouts(masked, masked.replace(warp_perception=True), seed=3)
     assert envs[1].base_env.cfg.warp_perception and _sigma_transform(envs[1]).warp_step
-    assert not _sigma_transform(envs[0]).warp_step
+    assert not envs[0].base_env.cfg.warp_perception and not _sigma_transform(envs[0]).warp_step
     assert any(int(s["next", "done"].sum()) > 0 for s in run)
     assert any(bool(s["next", "sigma_valid"].any()) for s in run)  # the object is seen

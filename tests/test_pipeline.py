@@ -1,4 +1,5 @@
-"""The perception modes of the pipeline produce the rates and delays they promise."""
+"""The perception modes of the pipeline produce the rates and delays they promise; the pipeline
+runs the same in the forms of speed=auto and speed=eager."""
 
 from pathlib import Path
 
@@ -7,19 +8,25 @@ import torch
 from hydra import compose, initialize_config_dir
 from torchrl.envs.utils import check_env_specs
 
+from siglona.config import ConfigError
 from siglona.envs.pipeline import make_siglona_env
+
+from _plans import AUTO_ON_CPU, EAGER
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 
-def _env(mode, extra=(), stagger=False):
-    # stagger_start off by default: the rate tests count steps within one episode per world
-    torch.manual_seed(0)  # env.rollout's random actions
+def _cfg(mode, extra=(), stagger=False):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose("config", overrides=["device=cpu", "env.num_envs=4", "task.base=ideal",
+        return compose("config", overrides=["device=cpu", "env.num_envs=4", "task.base=ideal",
                                             "task.objects.variants=1", f"perception={mode}",
                                             f"task.stagger_start={str(stagger).lower()}", *extra])
-    return make_siglona_env(cfg, "cpu")
+
+
+def _env(mode, extra=(), stagger=False, speed=EAGER):
+    # stagger_start off by default: the rate tests count steps within one episode per world
+    torch.manual_seed(0)  # env.rollout's random actions
+    return make_siglona_env(_cfg(mode, extra, stagger), "cpu", speed=speed)
 
 
 @pytest.mark.parametrize("mode", ["sim50", "kf5hz", "raw5hz"])
@@ -104,42 +111,31 @@ def test_reward_weights_scaled_by_the_policy_period():
     torch.testing.assert_close(terms[0] * 50.0, terms[1], rtol=1e-4, atol=1e-5)
 
 
-def test_compiled_task_step_and_reset_equal_eager():
-    # task.compile: the torch code after the physics as one compiled function gives the eager
-    # step's observations, rewards and flags (float32 round-off), through the whole pipeline;
-    # task.compile_reset: the reset's object placement and first observation too (staggered
-    # first episodes: worlds reset inside the rollout).
+def test_auto_and_eager_give_the_same_rollout_through_resets():
+    # speed=auto's parts that run on a CPU (AUTO_ON_CPU: the task step, the reset and the
+    # perception transforms compiled, sync-free partial resets whose view and Sigma Points run as
+    # Warp kernels) against speed=eager (TorchRL's partial reset, torch ops): every key of every
+    # step of the whole pipeline, through resets at every step (so that both draw the same random
+    # numbers), equal to float32 round-off, and the flags and integers exactly.
     from siglona.config import CompiledOrEager
-    from siglona.envs.loco_manip import LocoManipConfig
+    from siglona.transforms import HistoryStack, SigmaPointTransform
 
-    # task.compile null (the default) is the eager step on the CPU (compiled on CUDA)
-    default = _env("sim50").base_env
-    assert not isinstance(default._after_physics, CompiledOrEager)
-    assert not isinstance(default._reset_observe, CompiledOrEager)
-    with pytest.raises(ValueError, match="task.compile"):
-        LocoManipConfig(compile="on")
-    with pytest.raises(ValueError, match="task.compile_reset"):
-        LocoManipConfig(compile_reset=None)
-    with pytest.raises(ValueError, match="task.compile_controller"):
-        LocoManipConfig(compile_controller="yes")
-    with pytest.raises(ValueError, match="task.reset_forward"):
-        LocoManipConfig(reset_forward="no")
-    with pytest.raises(ValueError, match="task.compile_mode"):
-        LocoManipConfig(compile_mode="fast")
     outs = []
-    for comp in ("false", "true"):
-        env = _env("sim50", [f"task.compile={comp}", f"task.compile_reset={comp}", "task.episode_s=0.2",
-                             f"perception.history.compile={comp}"], stagger=True)
+    for plan in (EAGER, AUTO_ON_CPU):
+        env = _env("sim50", ["env.num_envs=16", "task.episode_s=0.1"], stagger=True, speed=plan)
         b = env.base_env
         fns = (b._after_physics, b._reset_task, b._place_camera, b._reset_observe)
-        for fn in fns:
-            assert isinstance(fn, CompiledOrEager) is (comp == "true")
+        compiled = plan is AUTO_ON_CPU
+        assert all(isinstance(fn, CompiledOrEager) is compiled for fn in fns)
+        assert env.sync_free_reset is compiled and env.compile_reset_merge is compiled
+        assert b.cfg.masked_reset is compiled and b.cfg.warp_perception is compiled
+        (sigma,) = [t for t in env.transform if isinstance(t, SigmaPointTransform)]
+        (history,) = [t for t in env.transform if isinstance(t, HistoryStack)]
+        assert sigma.masked_reset is compiled and sigma.warp_step is compiled and history.compiled is compiled
         env.set_seed(5)
         torch.manual_seed(2)
         outs.append(env.rollout(15, break_when_any_done=False))
-        assert env.compile_reset_merge is (comp == "true")
-        assert env.transform[-2].compiled is (comp == "true")  # HistoryStack
-        if comp == "true":  # no fallback to eager (the reset merge included)
+        if compiled:  # no fallback to eager (the reset merge included)
             assert all(f.compiled is not None for f in fns)
             assert env._reset_merge is not None and env._reset_merge.fn.compiled is not None
             # compiled for fixed shapes (dynamic=False), yet a reset of any number of worlds
@@ -150,35 +146,68 @@ def test_compiled_task_step_and_reset_equal_eager():
             td = outs[-1][:, -1]["next"].exclude("done", "terminated", "truncated")
             graphs = None
             for k in (2, 1, 3, 4):
-                mask = (torch.arange(4) < k).view(4, 1)
+                mask = (torch.arange(16) < k).view(16, 1)
                 env.reset(td.clone().set("_reset", mask))
                 td = env.rand_step(td)["next"].exclude("done", "terminated", "truncated")
                 if graphs is None:  # these keys differ from the rollout's: the merge's one new graph
                     graphs = counters["stats"]["unique_graphs"]
                     assert graphs > 0
             assert counters["stats"]["unique_graphs"] == graphs
-    eager, compiled = outs
+    eager, auto = outs
     assert eager["next", "reward"].abs().sum() > 0
-    assert eager["next", "done"][:, :-1].any()  # worlds reset inside the rollout
-    for key in ("proprio", "critic_obs", "reward", "sigma_short", "sigma_long", "T_world_cam"):
-        torch.testing.assert_close(compiled["next", key], eager["next", key], rtol=1e-4, atol=1e-5, msg=key)
-        if key != "reward":  # the root holds the observations after the resets
-            torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5, msg=key)
-    for key in ("done", "terminated", "truncated", "success", "task_type"):
-        assert torch.equal(compiled["next", key], eager["next", key]), key
-    # a compiled step that fails on its first call: one warning, then the eager step
-    env = _env("sim50", ["task.compile=true", "task.episode_s=0.2"], stagger=True)
+    assert eager["next", "done"].any(0).all(), "precondition: a world done at every step"
+    assert set(auto.keys(True, True)) == set(eager.keys(True, True))
+    for key in eager.keys(True, True):
+        if eager[key].dtype.is_floating_point:
+            torch.testing.assert_close(auto[key], eager[key], rtol=1e-4, atol=1e-5, msg=str(key))
+        else:
+            assert torch.equal(auto[key], eager[key]), key
 
-    def broken(*args):
-        raise RuntimeError("no backend")
 
-    env.base_env._after_physics.compiled = broken
-    env.set_seed(5)
-    torch.manual_seed(2)
-    with pytest.warns(UserWarning, match="task.compile.*no backend"):
-        fallback = env.rollout(15, break_when_any_done=False)
-    assert env.base_env._after_physics.compiled is None
-    torch.testing.assert_close(fallback["next", "reward"], eager["next", "reward"])
+def test_a_compiled_task_step_that_fails_falls_back_to_the_eager_step():
+    # a compiled step that fails on its first call: one warning that names the error, then the
+    # eager step, with the eager plan's rollout
+    plan = EAGER.replace(compile_task=True)
+    runs = []
+    for speed in (EAGER, plan):
+        env = _env("sim50", ["task.episode_s=0.2"], stagger=True, speed=speed)
+        if speed is plan:
+            def broken(*args):
+                raise RuntimeError("no backend")
+
+            env.base_env._after_physics.compiled = broken
+        env.set_seed(5)
+        torch.manual_seed(2)
+        if speed is plan:
+            with pytest.warns(UserWarning, match="speed=auto: the compiled task step failed.*no backend"):
+                runs.append(env.rollout(15, break_when_any_done=False))
+            assert env.base_env._after_physics.compiled is None
+        else:
+            runs.append(env.rollout(15, break_when_any_done=False))
+    assert runs[0]["next", "reward"].abs().sum() > 0
+    for key in runs[0].keys(True, True):
+        assert torch.equal(runs[1][key], runs[0][key]), key
+
+
+@pytest.mark.parametrize("group,key", [("task", "compile"), ("task", "compile_reset"), ("task", "compile_mode"),
+                                       ("task", "compile_controller"), ("task", "masked_reset"),
+                                       ("task", "warp_perception"), ("env", "sync_free_reset"),
+                                       ("env", "masked_reset")])
+def test_the_env_refuses_the_speed_parts_as_config_keys(group, key):
+    # the speed key decides what runs compiled or as Warp kernels: a per-part key of the task or
+    # the env is an error that names it
+    cfg = _cfg("sim50", [f"+{group}.{key}=true"])
+    with pytest.raises(ConfigError, match=rf"{group}\.{key}"):
+        make_siglona_env(cfg, "cpu")
+    with pytest.raises(ConfigError, match=rf"{group}\.{key}"):
+        make_siglona_env(cfg, "cpu", speed=EAGER)
+
+
+def test_task_reset_forward_is_checked():
+    from siglona.envs.loco_manip import LocoManipConfig
+
+    with pytest.raises(ValueError, match="task.reset_forward"):
+        LocoManipConfig(reset_forward="no")
 
 
 def test_reset_merge_equals_tensordicts_where():
@@ -226,29 +255,21 @@ def test_reset_merge_equals_tensordicts_where():
         merge(odd, reset_data(), reset)
 
 
-def test_sigma_compile_default_follows_the_device():
-    # perception.sigma.compile null (the default): compiled Sigma Points for a CUDA env only.
+def test_perception_transforms_take_their_form_from_the_plan():
+    # compile_perception compiles every transform's step, masked_reset and warp_perception give the
+    # Sigma Points' masked reset and Warp step; the eager plan none of them, on any device
+    from siglona.envs.pipeline import PerceptionConfig, perception_transforms
     from siglona.envs.robot import RobotConfig
-    from siglona.envs.pipeline import PerceptionConfig, SigmaConfig, perception_transforms
-    from siglona.transforms import SigmaPointTransform
+    from siglona.transforms import BlindSpotDrift, HistoryStack, SigmaPointNoise, SigmaPointTransform
 
     cam = RobotConfig().camera
-    for device, expect in (("cpu", False), ("cuda", True), (None, False)):
-        (sp,) = [t for t in perception_transforms(PerceptionConfig(), cam, 0.02, device=device)
-                 if isinstance(t, SigmaPointTransform)]
-        assert sp.compiled is expect, device
-    forced = PerceptionConfig(sigma=SigmaConfig(compile=True))
-    assert [t for t in perception_transforms(forced, cam, 0.02, device="cpu")][0].compiled is True
-    with pytest.raises(ValueError, match="perception.sigma.compile"):
-        SigmaConfig(compile="on")
-    # perception.noise.compile / blind_spot.compile: opt-in on any device
-    from siglona.envs.pipeline import BlindSpotConfig, NoiseConfig
-    from siglona.transforms import BlindSpotDrift, SigmaPointNoise
-
-    for on in (False, True):
-        pc = PerceptionConfig(noise=NoiseConfig(compile=on), blind_spot=BlindSpotConfig(compile=on))
-        ts = perception_transforms(pc, cam, 0.02, device="cuda")
-        assert [t.compiled for t in ts if isinstance(t, (SigmaPointNoise, BlindSpotDrift))] == [on, on]
+    kinds = (SigmaPointTransform, SigmaPointNoise, BlindSpotDrift, HistoryStack)
+    for plan, on in ((EAGER, False), (EAGER.replace(compile_perception=True), True), (AUTO_ON_CPU, True)):
+        ts = perception_transforms(PerceptionConfig(), cam, 0.02, speed=plan)
+        assert [type(t) for t in ts if isinstance(t, kinds)] == list(kinds)
+        assert [bool(t.compiled) for t in ts if isinstance(t, kinds)] == [on] * 4, plan.summary()
+        (sp,) = [t for t in ts if isinstance(t, SigmaPointTransform)]
+        assert sp.masked_reset is plan.masked_reset and sp.warp_step is plan.warp_perception
 
 
 @pytest.mark.parametrize("success_end", ["truncate", "terminate"])

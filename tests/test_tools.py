@@ -54,6 +54,25 @@ def test_op_counter_counts_ops_and_the_bytes_they_write():
     assert values.tolist() == [2.0 * 3] * 2 and idx.tolist() == [0, 0]
 
 
+def test_op_counter_speed_auto_is_autos_gpu_plan_without_its_cuda_parts():
+    # --speed auto counts what speed=auto leaves eager on a GPU outside its CUDA graphs: the GPU's
+    # plan of the config with the graphs and bf16 off; --speed eager every op
+    from hydra import compose, initialize_config_dir
+
+    from siglona.speed import EAGER, SpeedPlan
+
+    oc = _load("op_counts", ROOT / "benchmarks" / "op_counts.py")
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        siglona = compose("config", ["+experiment=siglona"])
+        gru = compose("config", ["+experiment=enc_gru"])
+    on_cpu = dict(compile_task=True, compile_reset=True, compile_controller=True, compile_perception=True,
+                  warp_perception=True)
+    assert oc.speed_plan("auto", siglona) == SpeedPlan(**on_cpu, sync_free_reset=True, masked_reset=True,
+                                                       compile_loss=True, compile_policy=True)
+    assert oc.speed_plan("auto", gru) == SpeedPlan(**on_cpu)
+    assert oc.speed_plan("eager", siglona) is EAGER and oc.speed_plan("eager", gru) is EAGER
+
+
 def _failure_modes():
     import siglona.eval.failure_modes as fm
 

@@ -1,4 +1,5 @@
-"""The PPO trainer and the train.py entry point, end to end on the CPU."""
+"""PPO (siglona.rl.ppo), its trainer (siglona.rl.trainer) and the train.py entry point, end to end
+on the CPU."""
 
 import json
 import warnings
@@ -11,10 +12,12 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from siglona.config import ConfigError, from_dict
-from siglona.modules import build_policy
 from siglona.checkpoint import load_checkpoint
+from siglona.config import ConfigError
+from siglona.modules import build_policy
 from siglona.rl.ppo import PPO, PPOConfig
+from siglona.rl.trainer import Trainer
+from siglona.speed import EAGER
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -58,7 +61,7 @@ class PointMass(EnvBase):
                          terminated=torch.zeros_like(trunc), truncated=trunc)
 
 
-def test_ppo_improves_on_a_point_mass(tmp_path):
+def test_trainer_improves_a_point_mass_policy_and_resumes_its_count(tmp_path):
     torch.manual_seed(0)
     env = PointMass()
     policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
@@ -67,8 +70,8 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
     cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
                     max_iterations=25, save_every=1000, keep_every=10)
     rewards = []
-    ppo = PPO(env, parts, cfg, run_dir=tmp_path, progress=False)
-    ppo.train(on_iteration=lambda p, logs: rewards.append(logs["reward_step_mean"]))
+    trainer = Trainer(env, parts, cfg, run_dir=tmp_path, progress=False)
+    trainer.train(on_iteration=lambda t, logs: rewards.append(logs["reward_step_mean"]))
     # a random policy scores about -0.8 per step here; a good one drives x to 0 within a few steps
     assert sum(rewards[:3]) / 3 < -0.5
     assert sum(rewards[-3:]) / 3 > 0.5 * sum(rewards[:3]) / 3
@@ -78,41 +81,43 @@ def test_ppo_improves_on_a_point_mass(tmp_path):
     assert kept == ["checkpoint_it000010.pt", "checkpoint_it000020.pt"]
     assert load_checkpoint(tmp_path / kept[0])["frames"] == 10 * 64 * 20
     # resuming continues the count
-    ppo2 = PPO(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
-               PPOConfig(**{**cfg.__dict__, "max_iterations": 27}), run_dir=tmp_path / "b", progress=False)
-    ppo2.load_state_dict(state)
-    ppo2.train()
+    trainer2 = Trainer(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
+                       PPOConfig(**{**cfg.__dict__, "max_iterations": 27}), run_dir=tmp_path / "b", progress=False)
+    trainer2.load_state_dict(state)
+    trainer2.train()
     assert load_checkpoint(tmp_path / "b" / "checkpoint.pt")["iteration"] == 27
     # a stripped checkpoint (no optimiser, as siglona.deploy.ship writes) resumes with a warning
     stripped = {k: v for k, v in state.items() if k != "optimizer"}
-    ppo3 = PPO(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
-               PPOConfig(**{**cfg.__dict__, "max_iterations": 26}), run_dir=tmp_path / "c", progress=False)
+    trainer3 = Trainer(PointMass(), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
+                       PPOConfig(**{**cfg.__dict__, "max_iterations": 26}), run_dir=tmp_path / "c", progress=False)
     with pytest.warns(UserWarning, match="no optimiser state"):
-        ppo3.load_state_dict(stripped)
-    assert ppo3.iteration == 25
-    torch.testing.assert_close(ppo3.actor.state_dict(), state["actor"])
+        trainer3.load_state_dict(stripped)
+    assert trainer3.iteration == 25
+    torch.testing.assert_close(trainer3.algo.actor.state_dict(), state["actor"])
 
 
-def test_ppo_with_bf16_autocast_learns_the_point_mass_as_float32_does(tmp_path):
-    """algo.amp=bf16 (the loss's forward under autocast) trains the point mass of the test above
+def test_bf16_update_learns_the_point_mass_as_float32_does(tmp_path):
+    """The plan's bf16 (the loss's forward under autocast) trains the point mass of the test above
     as float32 does: from the random policy's -0.7 a step to within 0.01 of float32's final reward
-    (about -0.02 a step, seen 2026-12-21 on this CPU for both)."""
+    (about -0.02 a step for both on a CPU)."""
     policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
               "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     final = {}
-    for amp in (None, "bf16"):
+    for bf16 in (False, True):
         torch.manual_seed(0)
         env = PointMass()
         parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
         cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
-                        max_iterations=25, save_every=1000, amp=amp)
+                        max_iterations=25, save_every=1000)
         rewards = []
-        PPO(env, parts, cfg, run_dir=tmp_path / str(amp), progress=False).train(
-            on_iteration=lambda p, logs: rewards.append(logs["reward_step_mean"]))
+        trainer = Trainer(env, parts, cfg, speed=EAGER.replace(bf16=bf16), run_dir=tmp_path / str(bf16),
+                          progress=False)
+        assert trainer.algo._amp is bf16
+        trainer.train(on_iteration=lambda t, logs: rewards.append(logs["reward_step_mean"]))
         assert sum(rewards[:3]) / 3 < -0.5
-        final[amp] = sum(rewards[-3:]) / 3
-    assert final["bf16"] > -0.1
-    assert abs(final["bf16"] - final[None]) < 0.01, final
+        final[bf16] = sum(rewards[-3:]) / 3
+    assert final[True] > -0.1
+    assert abs(final[True] - final[False]) < 0.01, final
 
 
 def _cfg(overrides):
@@ -145,17 +150,17 @@ def controller_run(tmp_path_factory):
     cfg = _cfg(["task=locomotion", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
                 "algo.max_iterations=2", "logger.backends=[csv]"])
     cwd = os.getcwd()
-    os.chdir(out)  # the run also refreshes outputs/controllers/ of the working directory
+    os.chdir(out)  # the working directory of the run, which it leaves alone
     try:
-        train(cfg, out)
+        train(cfg, out / "run")
     finally:
         os.chdir(cwd)
-    assert (out / "outputs" / "controllers" / "go2_controller.pt").is_file()
-    return out
+    assert sorted(p.name for p in out.iterdir()) == ["run"]  # no outputs/controllers/ beside the run
+    return out / "run"
 
 
 @pytest.mark.needs_go2
-def test_locomotion_run_writes_checkpoint_and_controller(controller_run):
+def test_locomotion_run_writes_checkpoint_and_controller_to_its_run_directory(controller_run):
     state = torch.load(controller_run / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 2 and state["frames"] == 2 * 8 * 4
     from siglona.envs.controller import load_controller
@@ -179,6 +184,30 @@ def test_siglona_pipeline_trains_end_to_end(controller_run, tmp_path, experiment
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 1 and "asc" in state["extra"]
     assert "env/asc/p_near" in logs
+
+
+@pytest.mark.needs_go2
+@pytest.mark.skipif(torch.cuda.is_available(), reason="device=auto trains on the GPU here")
+def test_train_py_runs_with_the_default_device_and_speed_on_a_cpu(tmp_path):
+    """``python train.py +experiment=siglona`` with device=auto and speed=auto (the defaults) on a
+    machine without a GPU: the CPU and the eager plan, each said once, and two iterations trained
+    into the run directory of Hydra's default layout under the working directory."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, str(Path(CONF).parent / "train.py"), "+experiment=siglona", "env.num_envs=16",
+           "algo.max_iterations=2"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("siglona: device=auto -> cpu") == 1, proc.stdout[-2000:]
+    assert "siglona: device cpu, speed=auto: everything eager" in proc.stdout, proc.stdout[-2000:]
+    assert proc.stderr.count("speed=auto on cpu") == 1, proc.stderr[-2000:]
+    (run,) = (tmp_path / "outputs").glob("*/*_siglona")
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == 2 and state["frames"] == 2 * 16 * 8
+    config = json.loads((run / "config.json").read_text())
+    assert (config["device"], config["speed"], config["env"]["num_envs"]) == ("auto", "auto", 16)
+    assert [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()] == [1, 2]
 
 
 def _flat(d, prefix=""):
@@ -210,46 +239,26 @@ def test_each_experiment_differs_from_siglona_only_where_intended(experiment, ex
     assert diff == expected
 
 
-@pytest.mark.parametrize("experiment", ["siglona", "no_bs_noise"])
-def test_speed_preset_turns_on_the_timed_options_only(experiment, tmp_path):
-    """+speed=graphs sets the opt-in options that the bench's `_compile` rows timed together on a
-    GPU (README, forty-second to forty-sixth sessions; the policy call compiled too) and nothing
-    else; on the CPU the graphs refuse by name."""
-    from omegaconf import OmegaConf
-
-    base = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}"]), resolve=False))
-    fast = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}", "+speed=graphs"]), resolve=False))
-    diff = {k: fast.get(k) for k in set(base) | set(fast) if base.get(k) != fast.get(k)}
-    assert diff == {"task.compile_reset": True, "task.compile_controller": True, "perception.noise.compile": True,
-                    "perception.blind_spot.compile": True, "perception.history.compile": True,
-                    "env.sync_free_reset": True, "env.masked_reset": True, "env.warp_perception": True,
-                    "algo.cudagraph_rollout": True, "algo.cudagraph_update": True, "algo.amp": "bf16",
-                    "algo.compile_policy": True}
-    algo = from_dict(PPOConfig, _cfg(["+speed=graphs"]).algo, "algo")
-    env = PointMass(n=8)
-    parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
-    with pytest.raises(ValueError, match="cudagraph_update needs a CUDA device"):
-        PPO(env, parts, algo, run_dir=tmp_path, progress=False)
-
-
 def test_resume_restores_weights_and_counters_exactly(tmp_path):
     env = PointMass(n=16)
     policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [16], "critic_hidden": [16],
               "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     cfg = PPOConfig(steps_per_env=4, max_iterations=3, save_every=1000)
-    ppo = PPO(env, build_policy(policy, env.action_spec, observation_spec=env.observation_spec), cfg,
-              run_dir=tmp_path, progress=False)
-    ppo.train()
+    trainer = Trainer(env, build_policy(policy, env.action_spec, observation_spec=env.observation_spec), cfg,
+                      run_dir=tmp_path, progress=False)
+    trainer.train()
     state = load_checkpoint(tmp_path / "checkpoint.pt")
-    fresh = PPO(PointMass(n=16), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
-                cfg, run_dir=tmp_path / "r", progress=False)
+    fresh = Trainer(PointMass(n=16), build_policy(policy, env.action_spec, observation_spec=env.observation_spec),
+                    cfg, run_dir=tmp_path / "r", progress=False)
     fresh.load_state_dict(state)
     assert (fresh.iteration, fresh.frames) == (3, 3 * 16 * 4)
-    for (k, a), (_, b) in zip(ppo.actor.state_dict().items(), fresh.actor.state_dict().items()):
-        assert torch.equal(a, b), k
-    for (k, a), (_, b) in zip(ppo.critic.state_dict().items(), fresh.critic.state_dict().items()):
-        assert torch.equal(a, b), k
-    assert fresh.optim.state_dict()["state"].keys() == ppo.optim.state_dict()["state"].keys()
+    a, b = trainer.algo, fresh.algo
+    for (k, x), (_, y) in zip(a.actor.state_dict().items(), b.actor.state_dict().items()):
+        assert torch.equal(x, y), k
+    for (k, x), (_, y) in zip(a.critic.state_dict().items(), b.critic.state_dict().items()):
+        assert torch.equal(x, y), k
+    assert b.optim.state_dict()["state"].keys() == a.optim.state_dict()["state"].keys()
+    assert b.lr == a.lr
 
 
 def test_wandb_and_csv_loggers_offline(tmp_path, monkeypatch):
@@ -336,11 +345,11 @@ def test_shipped_policy_evaluates_out_of_the_box(tmp_path, monkeypatch):
     built = []
     make = pipeline.make_siglona_env
     monkeypatch.setattr(pipeline, "make_siglona_env",
-                        lambda tcfg, dev: built.append(tcfg.task.compile) or make(tcfg, dev))
+                        lambda tcfg, dev, speed=None, **kw: built.append(speed) or make(tcfg, dev, speed=speed, **kw))
     rows = evaluate(ecfg, tmp_path / "ev")
     (row,) = rows.values()
     assert set(row) == {"sphere"} and row["sphere"]["runs"][0] in (0.0, 50.0, 100.0)
-    assert built == [False]  # eval.compile_task=false: the task step eager, on any device
+    assert built == [EAGER]  # speed=auto on this CPU: the evaluation env runs eagerly
 
 
 def test_commit_override(monkeypatch):
@@ -358,9 +367,9 @@ FLAT_POLICY = {"encoder": "flat", "distribution": "normal", "actor_hidden": [32]
 
 
 def _eager_and_compiled_ppo():
-    """Two PPOs with identical weights on one point-mass batch: eager, and algo.compile=true.
-    No entropy bonus: compiled, torchrl estimates the entropy by sampling (drawing from the
-    global RNG, which would change the minibatch order)."""
+    """Two PPOs with identical weights on one point-mass batch: the eager plan's, and one of the
+    plan's compile_loss. No entropy bonus: compiled, torchrl estimates the entropy by sampling
+    (drawing from the global RNG, which would change the minibatch order)."""
     torch.manual_seed(0)
     env = PointMass(n=32)
     spec = dict(observation_spec=env.observation_spec)
@@ -370,17 +379,17 @@ def _eager_and_compiled_ppo():
     parts_b.critic.load_state_dict(parts_a.critic.state_dict())
     with torch.no_grad():
         batch = env.rollout(8, parts_a.actor, break_when_any_done=False, auto_reset=True)
-    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, normalize_advantage=True, entropy_coeff=0.0)
-    eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_eager", progress=False)
-    comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_comp", progress=False)
+    base = PPOConfig(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, normalize_advantage=True, entropy_coeff=0.0)
+    eager = PPO(parts_a, base, 32, "cpu", speed=EAGER)
+    comp = PPO(parts_b, base, 32, "cpu", speed=EAGER.replace(compile_loss=True))
     return eager, comp, batch
 
 
 def _same_update(eager, comp, batch, **tol):
     torch.manual_seed(1)
-    logs_a = eager._update(batch.clone())
+    logs_a = eager.update(batch.clone())
     torch.manual_seed(1)
-    logs_b = comp._update(batch.clone())
+    logs_b = comp.update(batch.clone())
     for k in ("loss_objective", "loss_critic"):
         torch.testing.assert_close(logs_b[k], logs_a[k], **tol)
     for (name, a), b in zip(eager.actor.state_dict().items(), comp.actor.state_dict().values()):
@@ -388,16 +397,17 @@ def _same_update(eager, comp, batch, **tol):
 
 
 def test_compiled_loss_gives_the_eager_update():
-    # algo.compile: the same PPO update as eager (same batch, same minibatch order), to float32
-    # round-off, and the update moved the weights.
+    # the plan's compile_loss: the same PPO update as eager (same batch, same minibatch order), to
+    # float32 round-off, and the update moved the weights.
     eager, comp, batch = _eager_and_compiled_ppo()
-    assert comp._loss_fn is not comp.loss
+    assert eager._loss_fn is eager.loss and comp._loss_fn is not comp.loss
     before = {k: v.clone() for k, v in eager.actor.state_dict().items()}
     _same_update(eager, comp, batch, rtol=1e-4, atol=1e-5)
     assert any(not torch.equal(before[k], v) for k, v in eager.actor.state_dict().items())
+    assert comp._loss_fn is not comp.loss  # no fallback to the eager loss
 
 
-def test_compile_failure_falls_back_to_the_eager_loss():
+def test_a_compiled_loss_that_fails_falls_back_to_the_eager_loss():
     # A compiler that fails on the first minibatch: one warning naming the error, then the same
     # update as an eager PPO (the fallback must not skip or double a minibatch).
     eager, comp, batch = _eager_and_compiled_ppo()
@@ -406,7 +416,7 @@ def test_compile_failure_falls_back_to_the_eager_loss():
         raise RuntimeError("no backend here")
 
     comp._loss_fn = broken
-    with pytest.warns(UserWarning, match="algo.compile.*RuntimeError: no backend here"):
+    with pytest.warns(UserWarning, match="compiled PPO loss failed.*RuntimeError: no backend here"):
         _same_update(eager, comp, batch)
     assert comp._loss_fn is comp.loss
 
@@ -419,8 +429,7 @@ def test_value_clip_as_float_gives_torchrls_loss():
     torch.manual_seed(0)
     env = PointMass(n=16)
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
-    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, clip_value=0.05, entropy_coeff=0.0),
-              run_dir="/tmp/siglona_test_clip", progress=False)
+    ppo = PPO(parts, PPOConfig(steps_per_env=4, clip_value=0.05, entropy_coeff=0.0), 16, "cpu")
     assert isinstance(ppo.loss.clip_value, float) and ppo.loss.clip_value == 0.05
     ref = ClipPPOLoss(parts.actor, parts.critic, clip_epsilon=0.2, entropy_bonus=False, critic_coeff=1.0,
                       loss_critic_type="l2", normalize_advantage=True, clip_value=0.05)
@@ -435,15 +444,15 @@ def test_value_clip_as_float_gives_torchrls_loss():
         torch.testing.assert_close(ours[k], theirs[k])
 
 
-def test_compiled_collection_policy_stores_the_eager_log_probs():
-    # algo.compile_policy: the collector's policy call goes through torch.compile; what it stores
-    # (actions and their log-probabilities) must be what the eager actor gives for those actions.
+def test_compiled_collection_policy_stores_the_eager_log_probs(tmp_path):
+    # the plan's compile_policy: the collector's policy call goes through torch.compile; what it
+    # stores (actions and their log-probabilities) must be what the eager actor gives for those actions.
     torch.manual_seed(0)
     env = PointMass(n=16)
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
-    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, compile_policy=True), run_dir="/tmp/siglona_test_cpol",
-              progress=False)
-    collector = ppo.make_collector()
+    trainer = Trainer(env, parts, PPOConfig(steps_per_env=4), speed=EAGER.replace(compile_policy=True),
+                      run_dir=tmp_path, progress=False)
+    collector = trainer.make_collector()
     assert collector.compiled_policy
     batch = next(iter(collector))
     collector.shutdown()
@@ -454,22 +463,27 @@ def test_compiled_collection_policy_stores_the_eager_log_probs():
     logp = batch.get(parts.actor.log_prob_keys[0])
     torch.testing.assert_close(logp.reshape(expect.shape), expect, rtol=1e-4, atol=1e-4)
     assert batch["action"].std() > 0.1  # sampled, not the mean
-    with pytest.raises(ValueError, match="algo.cudagraph_policy"):
-        PPO(env, parts, PPOConfig(cudagraph_policy=True), run_dir="/tmp/siglona_test_cpol", progress=False)
+    assert not Trainer(env, parts, PPOConfig(steps_per_env=4), run_dir=tmp_path).make_collector().compiled_policy
 
 
-def test_compile_default_follows_the_device():
-    # algo.compile null (the default): compiled on CUDA only; on this CPU the loss stays eager.
+def test_speed_auto_on_the_cpu_updates_with_the_eager_loss():
+    # speed=auto resolves to the eager plan on a CPU: the eager loss, no update graph, the learning
+    # rate a float, float32 products; the plan's compile_loss on the CPU compiles the loss
+    from siglona.config import CompiledOrEager
+    from siglona.speed import plan_for
+
     env = PointMass(n=8)
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
-    ppo = PPO(env, parts, PPOConfig(steps_per_env=2), run_dir="/tmp/siglona_test_cdef", progress=False)
-    assert PPOConfig().compile is None and ppo._loss_fn is ppo.loss
-    with pytest.raises(ValueError, match="algo.compile"):
-        PPOConfig(compile="yes")
+    plan = plan_for(_cfg(["+experiment=siglona"]), "cpu", quiet=True)
+    ppo = PPO(parts, PPOConfig(steps_per_env=2), 8, "cpu", speed=plan)
+    assert ppo._loss_fn is ppo.loss and ppo.update_graph is None and ppo._lr_t is None and not ppo._amp
+    assert not isinstance(ppo._critic_value, CompiledOrEager)
+    comp = PPO(parts, PPOConfig(steps_per_env=2), 8, "cpu", speed=EAGER.replace(compile_loss=True))
+    assert comp._loss_fn is not comp.loss and isinstance(comp._critic_value, CompiledOrEager)
 
 
-def test_bf16_update_matches_float32(tmp_path):
-    """algo.amp=bf16: the same minibatch gives nearly the same losses and gradients as float32
+def test_bf16_update_matches_float32():
+    """The plan's bf16: the same minibatch gives nearly the same losses and gradients as float32
     (bfloat16 products, so not bit-identical: the autocast is really on), with float32 policy
     outputs and log-probabilities."""
     torch.manual_seed(0)
@@ -477,10 +491,9 @@ def test_bf16_update_matches_float32(tmp_path):
     policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
               "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     ppos = []
-    for amp in (None, "bf16"):
+    for bf16 in (False, True):
         parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
-        ppos.append(PPO(env, parts, PPOConfig(steps_per_env=20, amp=amp), run_dir=tmp_path / str(amp),
-                        progress=False))
+        ppos.append(PPO(parts, PPOConfig(steps_per_env=20), 64, "cpu", speed=EAGER.replace(bf16=bf16)))
     ppos[1].loss.load_state_dict(ppos[0].loss.state_dict())
     with torch.no_grad():
         batch = env.rollout(20, ppos[0].actor, break_when_any_done=False)
@@ -500,42 +513,10 @@ def test_bf16_update_matches_float32(tmp_path):
         out = ppo._backward(ppo.loss, mb.clone())
         losses.append(torch.stack([out[k].detach() for k in ("loss_objective", "loss_critic")]))
         grads.append(torch.cat([p.grad.flatten() for p in ppo.loss.parameters() if p.grad is not None]))
+    assert not torch.equal(losses[1], losses[0])  # the autocast is on in the second
     torch.testing.assert_close(losses[1], losses[0], rtol=0.03, atol=1e-3)
     cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
     assert cos > 0.99, cos
-    with pytest.raises(ValueError, match="algo.amp"):
-        PPOConfig(amp="fp16")
-
-
-def test_compiled_recurrent_loss_gives_the_eager_update():
-    """algo.compile with Enc-GRU (scan backend): the same PPO update as eager on a rollout with
-    resets inside the rows; the pad backend is refused by name."""
-    from test_modules import _env_for, _policy
-
-    torch.manual_seed(0)
-    parts_a = _policy("gru", n=8, gru={"hidden_size": 16})
-    parts_b = _policy("gru", n=8, gru={"hidden_size": 16})
-    parts_b.actor.load_state_dict(parts_a.actor.state_dict())
-    parts_b.critic.load_state_dict(parts_a.critic.state_dict())
-    env = _env_for(parts_a, 8)
-    with torch.no_grad():
-        batch = env.rollout(8, parts_a.rollout_policy, break_when_any_done=False)
-    assert batch["is_init"][:, 1:].any()  # resets inside the sequences
-    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
-    eager = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_gru_eager", progress=False)
-    comp = PPO(env, parts_b, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_gru_comp", progress=False)
-    assert eager.recurrent and comp._loss_fn is not comp.loss
-    before = {k: v.clone() for k, v in eager.actor.state_dict().items()}
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        _same_update(eager, comp, batch, rtol=1e-4, atol=1e-5)
-    assert not [w for w in caught if "algo.compile" in str(w.message)]  # no fallback to the eager loss
-    assert comp._loss_fn is not comp.loss
-    assert any(not torch.equal(before[k], v) for k, v in eager.actor.state_dict().items())
-    pad = _policy("gru", n=8, gru={"hidden_size": 16, "backend": "pad"})
-    with pytest.raises(ValueError, match="policy.gru.backend=scan"):
-        PPO(_env_for(pad, 8), pad, PPOConfig(**base, compile=True), run_dir="/tmp/siglona_test_gru_pad",
-            progress=False)
 
 
 def test_gae_recursion_matches_a_float64_reference():
@@ -585,8 +566,7 @@ def test_advantages_equal_torchrls_gae_module(encoder):
     term[:, ::3] = False  # some episode ends become time-outs (done, not terminated): bootstrapped
     batch["next", "terminated"] = term
     assert (batch["next", "done"] & ~term).any() and term.any()
-    ppo = PPO(env, parts, PPOConfig(steps_per_env=12, gamma=0.97, lmbda=0.9), run_dir="/tmp/siglona_test_gae",
-              progress=False)
+    ppo = PPO(parts, PPOConfig(steps_per_env=12, gamma=0.97, lmbda=0.9), 8, "cpu")
     ref = GAE(gamma=0.97, lmbda=0.9, value_network=parts.critic, average_gae=False, deactivate_vmap=ppo.recurrent)
     ppo._train_mode(False)
     ours, theirs = batch.clone(), batch.clone()
@@ -618,15 +598,15 @@ def test_replay_buffer_keeps_only_what_the_loss_reads(encoder):
     with torch.no_grad():
         batch = env.rollout(8, parts_a.rollout_policy, break_when_any_done=False)
     base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
-    lean = PPO(env, parts_a, PPOConfig(**base), run_dir="/tmp/siglona_test_lean", progress=False)
-    full = PPO(env, parts_b, PPOConfig(**base), run_dir="/tmp/siglona_test_full", progress=False)
+    lean = PPO(parts_a, PPOConfig(**base), 8, "cpu")
+    full = PPO(parts_b, PPOConfig(**base), 8, "cpu")
     everything = list(batch.keys(True, True)) + ["advantage", "value_target", "state_value"]
     full._minibatch_keys = lambda: everything
     torch.manual_seed(1)
-    logs_a = lean._update(batch.clone())
+    logs_a = lean.update(batch.clone())
     stored = set(lean.buffer[:1].keys(True, True))
     torch.manual_seed(1)
-    logs_b = full._update(batch.clone())
+    logs_b = full.update(batch.clone())
     assert ("next", "reward") in set(full.buffer[:1].keys(True, True))
     assert not any(isinstance(k, tuple) and k[0] == "next" for k in stored)
     assert {"action", "action_log_prob", "advantage", "value_target", "state_value"} <= stored
@@ -637,7 +617,7 @@ def test_replay_buffer_keeps_only_what_the_loss_reads(encoder):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
 
 
-def test_dropout_only_in_the_update():
+def test_dropout_only_in_the_update(tmp_path):
     """The TCN's dropout (table 6: 0.1) is off while collecting and in GAE, on in the minibatch
     updates: PPO switches the networks themselves (torchrl's loss module does not own them as
     children, so its own train()/eval() would leave them in train mode)."""
@@ -651,9 +631,8 @@ def test_dropout_only_in_the_update():
         assert drop and drop[0].p > 0
         drop[0].register_forward_hook(lambda m, i, o: calls.append((torch.is_grad_enabled(), m.training)))
     env = _env_for(parts, 8)
-    ppo = PPO(env, parts, PPOConfig(steps_per_env=4, num_minibatches=2, epochs=1, max_iterations=1),
-              run_dir="/tmp/siglona_test_dropout", progress=False)
-    ppo.train()
+    Trainer(env, parts, PPOConfig(steps_per_env=4, num_minibatches=2, epochs=1, max_iterations=1),
+            run_dir=tmp_path, progress=False).train()
     no_grad = [training for grad, training in calls if not grad]
     with_grad = [training for grad, training in calls if grad]
     assert no_grad and with_grad  # collection / GAE, and the update, both ran
@@ -663,8 +642,8 @@ def test_dropout_only_in_the_update():
 
 
 def test_compiled_gae_critic_equals_eager():
-    """With algo.compile, GAE's critic calls go through torch.compile (inductor's default mode):
-    the same values, advantages and targets as the eager critic, and no fallback to eager."""
+    """With the plan's compile_loss, GAE's critic calls go through torch.compile (inductor's default
+    mode): the same values, advantages and targets as the eager critic, and no fallback to eager."""
     from test_modules import _env_for, _policy
 
     torch.manual_seed(0)
@@ -674,8 +653,7 @@ def test_compiled_gae_critic_equals_eager():
         batch = env.rollout(8, parts.rollout_policy, break_when_any_done=False)
     out = {}
     for compiled in (False, True):
-        ppo = PPO(env, parts, PPOConfig(steps_per_env=8, compile=compiled), run_dir="/tmp/siglona_test_gae_c",
-                  progress=False)
+        ppo = PPO(parts, PPOConfig(steps_per_env=8), 8, "cpu", speed=EAGER.replace(compile_loss=compiled))
         ppo._train_mode(False)
         out[compiled] = batch.clone()
         with torch.no_grad():

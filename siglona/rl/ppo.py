@@ -124,11 +124,7 @@ class PPO:
         self.frames_per_batch = self.num_envs * cfg.steps_per_env
         self.recurrent = bool(getattr(parts, "recurrent", False))
         cuda = self.device.type == "cuda"
-        if (speed.compile_loss or speed.cudagraph_update or speed.bf16) and self.recurrent:
-            raise ValueError(f"the speed plan's update parts ({speed.summary()}) are for feed-forward policies; "
-                             "resolve_speed leaves them off for a recurrent one")
-        if speed.cudagraph_update and not cuda:
-            raise ValueError(f"the speed plan's cudagraph_update needs a CUDA device, training is on {self.device}")
+        self._check_speed(speed, cuda)
 
         self.loss = ClipPPOLoss(
             self.actor, self.critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
@@ -190,6 +186,15 @@ class PPO:
             # Same initial weights everywhere: rank 0's.
             for t in list(self.loss.parameters()) + [b for b in self.loss.buffers()]:
                 dist.broadcast(t.data, src=0)
+
+    def _check_speed(self, speed: SpeedPlan, cuda: bool) -> None:
+        """The errors of the plan's update parts for this policy and device (resolve_speed gives
+        none of them)."""
+        if (speed.compile_loss or speed.cudagraph_update or speed.bf16) and self.recurrent:
+            raise ValueError(f"the speed plan's update parts ({speed.summary()}) are for feed-forward policies; "
+                             "resolve_speed leaves them off for a recurrent one")
+        if speed.cudagraph_update and not cuda:
+            raise ValueError(f"the speed plan's cudagraph_update needs a CUDA device, training is on {self.device}")
 
     @property
     def lr(self) -> float:
