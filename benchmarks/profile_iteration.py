@@ -111,7 +111,7 @@ def main(argv=None):
     n = args.num_envs or (16384 if torch.device(dev).type == "cuda" else 32)
     with initialize_config_dir(str(ROOT / "conf"), version_base=None):
         cfg = compose("config", [f"device={dev}", f"env.num_envs={n}", "+experiment=siglona", f"speed={args.speed}",
-                                 f"task.controller={args.controller}", "logger.backends=[csv]", *args.set])
+                                 f"task.controller={args.controller}", "logger.writers=[csv]", *args.set])
     apply_matmul_precision(cfg, dev)  # as training does (TF32 on CUDA by default)
     plan = plan_for(cfg, dev)
     env = make_env(cfg, dev, speed=plan)

@@ -70,7 +70,7 @@ def bench_task(task: str, nworld, device, steps, iterations, rows: set, controll
     from siglona.envs.pipeline import make_env
     from siglona.runtime import apply_matmul_precision
 
-    over = [f"device={device}", f"env.num_envs={nworld}", "logger.backends=[csv]"]
+    over = [f"device={device}", f"env.num_envs={nworld}", "logger.writers=[csv]"]
     over += ["task=locomotion"] if task == "loco" else []
     if task == "siglona" and controller:
         over += [f"task.controller={controller}"]

@@ -24,7 +24,7 @@ def graph_test_env(device: str = "cuda", num_envs: int = 64, masked_reset: bool 
 
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=[
-            f"device={device}", f"env.num_envs={num_envs}", "logger.backends=[csv]", "+experiment=siglona",
+            f"device={device}", f"env.num_envs={num_envs}", "logger.writers=[csv]", "+experiment=siglona",
             "task.episode_s=0.3", "task.stagger_start=true"])
     speed = EAGER.replace(physics_graph=torch.device(device).type == "cuda", sync_free_reset=True,
                           masked_reset=masked_reset, warp_perception=warp_perception)

@@ -38,7 +38,7 @@ def test_bad_controller_files_fail_clearly(tmp_path):
 def test_shipped_controller_stands_and_walks_for_10_s():
     ctrl = load_controller(shipped_controller_path())
     cfg = LocomotionConfig(num_envs=4, device="cpu", episode_s=12.0, push_interval_s=1e9,
-                           commands=CommandConfig(resample_s=(1e6, 1e6)))
+                           commands=CommandConfig(interval_s=(1e6, 1e6)))
     env = LocomotionEnv(cfg, seed=3)
     td = env.reset()
     env.commands.copy_(torch.tensor([[0.0, 0, 0, 0], [0.0, 0, 0, 0], [0.5, 0, 0, 0], [0.5, 0, 0, 0]]))

@@ -191,7 +191,7 @@ def _eval_cfg(checkpoints, extra=()):
 
     conf = str(Path(__file__).resolve().parents[1] / "conf")
     overrides = ["device=cpu", f"eval.checkpoints=[{','.join(map(str, checkpoints))}]", "eval.runs=1",
-                 "eval.trials=1", "eval.objects=[sphere]", "eval.wandb_table=false", "logger.backends=[csv]",
+                 "eval.trials=1", "eval.objects=[sphere]", "eval.wandb_table=false", "logger.writers=[csv]",
                  *extra]
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         return compose("evaluate", overrides=overrides)

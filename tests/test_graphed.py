@@ -201,7 +201,7 @@ def _build(extra=(), with_parts=False, speed=SYNC_FREE):
 
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=[
-            "device=cpu", "env.num_envs=16", "logger.backends=[csv]", "task.objects.variants=1", "+experiment=siglona",
+            "device=cpu", "env.num_envs=16", "logger.writers=[csv]", "task.objects.variants=1", "+experiment=siglona",
             # 0.1 s episodes with staggered starts: worlds finish (and reset) at every step
             "task.base=ideal", "task.episode_s=0.1", "task.stagger_start=true", *extra])
     env = make_siglona_env(cfg, "cpu", speed=speed)

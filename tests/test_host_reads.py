@@ -17,7 +17,7 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
 def _cfg(extra=(), siglona=True):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        return compose("config", overrides=["device=cpu", "env.num_envs=16", "logger.backends=[csv]",
+        return compose("config", overrides=["device=cpu", "env.num_envs=16", "logger.writers=[csv]",
                                             *(["task.objects.variants=1"] if siglona else []), *extra])
 
 

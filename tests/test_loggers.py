@@ -50,7 +50,7 @@ def _csv_rows(root, name):
 
 def test_log_metrics_is_one_wandb_call_per_iteration(tmp_path, fake_init, monkeypatch):
     monkeypatch.delenv("WANDB_MODE", raising=False)
-    lg = MultiLogger(LoggerConfig(backends=["csv", "wandb"]), "t", tmp_path, config={"a": 1}, wandb_init=fake_init)
+    lg = MultiLogger(LoggerConfig(writers=["csv", "wandb"]), "t", tmp_path, config={"a": 1}, wandb_init=fake_init)
     for logs, step in _iterations():
         lg.log_metrics(logs, step=step)
     lg.close()
@@ -62,7 +62,7 @@ def test_log_metrics_is_one_wandb_call_per_iteration(tmp_path, fake_init, monkey
 
 def test_log_scalar_calls_of_one_step_go_out_as_one_row(tmp_path, fake_init, monkeypatch):
     monkeypatch.delenv("WANDB_MODE", raising=False)
-    lg = MultiLogger(LoggerConfig(backends=["wandb"]), "t", tmp_path, wandb_init=fake_init)
+    lg = MultiLogger(LoggerConfig(writers=["wandb"]), "t", tmp_path, wandb_init=fake_init)
     (run,) = fake_init.runs
     its = _iterations()
     for i, (logs, step) in enumerate(its):
@@ -84,18 +84,18 @@ def test_wandb_mode_env_var_wins(tmp_path, fake_init, monkeypatch, env, cfg_mode
         monkeypatch.delenv("WANDB_MODE", raising=False)
     else:
         monkeypatch.setenv("WANDB_MODE", env)
-    MultiLogger(LoggerConfig(backends=["wandb"], wandb_mode=cfg_mode), "t", tmp_path, wandb_init=fake_init)
+    MultiLogger(LoggerConfig(writers=["wandb"], wandb_mode=cfg_mode), "t", tmp_path, wandb_init=fake_init)
     (run,) = fake_init.runs
     assert run.init_kwargs.get("mode") == passed and ("mode" in run.init_kwargs) == (passed is not None)
 
 
 def test_wandb_disabled_and_bad_modes(tmp_path, fake_init, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")
-    lg = MultiLogger(LoggerConfig(backends=["wandb"], wandb_mode="online"), "t", tmp_path, wandb_init=fake_init)
+    lg = MultiLogger(LoggerConfig(writers=["wandb"], wandb_mode="online"), "t", tmp_path, wandb_init=fake_init)
     assert fake_init.runs == [] and lg.loggers == []
     monkeypatch.setenv("WANDB_MODE", "ofline")
     with pytest.raises(ValueError, match="WANDB_MODE='ofline'"):
-        MultiLogger(LoggerConfig(backends=["wandb"]), "t", tmp_path, wandb_init=fake_init)
+        MultiLogger(LoggerConfig(writers=["wandb"]), "t", tmp_path, wandb_init=fake_init)
     monkeypatch.delenv("WANDB_MODE")
     with pytest.raises(ValueError, match="logger.wandb_mode"):
         LoggerConfig(wandb_mode="sometimes")
@@ -122,7 +122,7 @@ def test_video_is_an_mp4_of_every_frame_at_its_fps(tmp_path, fake_init, monkeypa
     import wandb
 
     monkeypatch.delenv("WANDB_MODE", raising=False)
-    lg = MultiLogger(LoggerConfig(backends=["csv", "wandb"]), "t", tmp_path, wandb_init=fake_init)
+    lg = MultiLogger(LoggerConfig(writers=["csv", "wandb"]), "t", tmp_path, wandb_init=fake_init)
     t, h, w = 12, 33, 48  # an odd height: padded by one black row for yuv420p
     lg.log_metrics({"loss": 1.0}, step=7)
     lg.log_video("video/ego", _gray_video(t, h, w), step=7, fps=10)
@@ -141,7 +141,7 @@ def test_video_is_an_mp4_of_every_frame_at_its_fps(tmp_path, fake_init, monkeypa
 
 
 def test_bad_video_is_one_clear_error(tmp_path):
-    lg = MultiLogger(LoggerConfig(backends=["csv"]), "t", tmp_path)
+    lg = MultiLogger(LoggerConfig(writers=["csv"]), "t", tmp_path)
     with pytest.raises(ValueError, match=r"\[T, C, H, W\].*\(5, 8, 8, 3\)"):
         lg.log_video("v", np.zeros((5, 8, 8, 3), dtype=np.uint8))
     with pytest.raises(ValueError, match="uint8, got float32"):

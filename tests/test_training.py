@@ -148,7 +148,7 @@ def controller_run(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("loco")
     cfg = _cfg(["task=locomotion", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
-                "algo.max_iterations=2", "logger.backends=[csv]"])
+                "algo.max_iterations=2", "logger.writers=[csv]"])
     cwd = os.getcwd()
     os.chdir(out)  # the working directory of the run, which it leaves alone
     try:
@@ -178,7 +178,7 @@ def test_siglona_pipeline_trains_end_to_end(controller_run, tmp_path, experiment
     from siglona.rl.trainer import train
 
     cfg = _cfg([f"+experiment={experiment}", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
-                "algo.max_iterations=1", "logger.backends=[csv]", f"task.controller={controller_run / 'controller.pt'}",
+                "algo.max_iterations=1", "logger.writers=[csv]", f"task.controller={controller_run / 'controller.pt'}",
                 "task.objects.variants=2"])
     logs = train(cfg, tmp_path)
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
@@ -267,7 +267,7 @@ def test_wandb_and_csv_loggers_offline(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
     from siglona.rl.loggers import LoggerConfig, MultiLogger
 
-    lg = MultiLogger(LoggerConfig(backends=["csv", "wandb"]), "t", tmp_path, config={"a": 1})
+    lg = MultiLogger(LoggerConfig(writers=["csv", "wandb"]), "t", tmp_path, config={"a": 1})
     lg.log_scalar("loss", 1.5, step=3)
     lg.close()
     assert len(lg.loggers) == 2
@@ -298,12 +298,12 @@ def test_evaluate_a_checkpoint_from_another_machine(controller_run, tmp_path):
     gone = tmp_path / "elsewhere.pt"
     shutil.copy(moved, gone)
     cfg = _cfg(["+experiment=siglona", "device=cpu", "env.num_envs=8", "algo.steps_per_env=4",
-                "algo.max_iterations=1", "logger.backends=[csv]", f"task.controller={gone}",
+                "algo.max_iterations=1", "logger.writers=[csv]", f"task.controller={gone}",
                 "task.objects.variants=1"])
     train(cfg, tmp_path / "run")
     gone.unlink()
     overrides = ["device=cpu", f"eval.checkpoints=[{tmp_path / 'run' / 'checkpoint.pt'}]", "eval.runs=1",
-                 "eval.trials=2", "eval.objects=[cuboid,sphere]", "eval.wandb_table=false", "logger.backends=[csv]"]
+                 "eval.trials=2", "eval.objects=[cuboid,sphere]", "eval.wandb_table=false", "logger.writers=[csv]"]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         ecfg = compose("evaluate", overrides=overrides)
         ecfg_ctrl = compose("evaluate", overrides=overrides + [f"eval.controller={moved}"])
@@ -339,7 +339,7 @@ def test_shipped_policy_evaluates_out_of_the_box(tmp_path, monkeypatch):
     assert "optimizer" not in state and state["frames"] > 1e7 and state["meta"]["note"]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         ecfg = compose("evaluate", overrides=["device=cpu", "eval.runs=1", "eval.trials=2", "eval.objects=[sphere]",
-                                              "eval.wandb_table=false", "logger.backends=[csv]"])
+                                              "eval.wandb_table=false", "logger.writers=[csv]"])
     import siglona.envs.pipeline as pipeline
 
     built = []

@@ -1,6 +1,6 @@
 # CSV files (scalars; videos as mp4 under <run_dir>/videos) and a wandb run. WANDB_MODE in the
 # environment, where set, decides wandb's mode; else wandb_mode below (null: wandb's default, online).
-backends: [csv, wandb]
+writers: [csv, wandb]
 project: siglona
 wandb_mode: offline   # offline, online, disabled or null
 group: null

@@ -22,7 +22,7 @@ task:
     w_z: [-1.0, 1.0]
     pitch: [-0.57, 0.57]
     zero_prob: 0.1
-    resample_s: [4.0, 8.0]
+    interval_s: [4.0, 8.0]
   rewards:
     tracking_lin_vel: 1.5
     tracking_ang_vel: 0.75

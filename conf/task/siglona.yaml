@@ -16,7 +16,7 @@ objects:
   mix: paper              # paper: cuboid, sphere, cylinder, the 26 scanned items, box, basket (containers); procedural: no scans; none
   names: []               # added to the mix: registry names, mesh files, folders, {path: f.obj, scale: 0.001, container: true|false|auto, name: label}
   variants: 32            # random draws of each procedural shape
-  num_points: 1000        # surface samples per object
+  num_points: 1000        # surface points per object
   objects_dir: null       # folder of the scanned items; null: $SIGLONA_OBJECTS, ../shared/objects of a checkout, else ~/.cache/siglona/objects (fetched on first use)
   vertical_prob: 0.01     # a cuboid / cylinder stands on end (else lies; scans and meshes keep their file's +z up)
   random_up_axis: false   # true: graspables rest on a random face instead

@@ -27,17 +27,17 @@ COMMAND_NAMES = ("v_x", "v_y", "w_z", "pitch")
 class CommandConfig:
     # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
     RANGES = {"v_x": "ordered [-inf, inf]", "v_y": "ordered [-inf, inf]", "w_z": "ordered [-inf, inf]",
-              "pitch": "ordered [-inf, inf]", "zero_prob": "[0, 1]", "resample_s": "ordered > 0"}
+              "pitch": "ordered [-inf, inf]", "zero_prob": "[0, 1]", "interval_s": "ordered > 0"}
 
     v_x: tuple[float, float] = (-0.5, 1.0)
     v_y: tuple[float, float] = (-0.5, 0.5)
     w_z: tuple[float, float] = (-1.0, 1.0)
     pitch: tuple[float, float] = (-0.57, 0.57)
     zero_prob: float = 0.1  # probability that a resample is "stand still" (velocities zero)
-    resample_s: tuple[float, float] = (4.0, 8.0)
+    interval_s: tuple[float, float] = (4.0, 8.0)
 
     def __post_init__(self):
-        for name in COMMAND_NAMES + ("resample_s",):
+        for name in COMMAND_NAMES + ("interval_s",):
             lo, hi = getattr(self, name)
             if lo > hi:
                 raise ValueError(f"commands.{name}: low {lo} > high {hi}")
@@ -236,7 +236,7 @@ class LocomotionEnv(BatchedEnv):
         still = torch.rand(n, device=dev, generator=g) < self.cfg.commands.zero_prob
         cmd[:, 0:3] = torch.where(still.unsqueeze(-1), torch.zeros_like(cmd[:, 0:3]), cmd[:, 0:3])
         self.commands.copy_(torch.where(mask.unsqueeze(-1), cmd, self.commands))
-        lo, hi = self.cfg.commands.resample_s
+        lo, hi = self.cfg.commands.interval_s
         steps = ((lo + (hi - lo) * torch.rand(n, device=dev, generator=g)) / self.dt).long().clamp_min(1)
         self.cmd_timer.copy_(torch.where(mask, steps, self.cmd_timer))
 

@@ -351,7 +351,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
     for ckpt in checkpoints:  # and every file that is no SigLoMa checkpoint
         check_checkpoint(ckpt, ecfg.controller)
-    if ecfg.wandb_table and "wandb" in cfg.logger.backends:
+    if ecfg.wandb_table and "wandb" in cfg.logger.writers:
         from siglona.rl.loggers import wandb_mode
 
         wandb_mode(cfg.logger.get("wandb_mode"))  # a bad WANDB_MODE / logger.wandb_mode: its error now
@@ -407,7 +407,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     rows = out
     print(f"\nsuccess % over {ecfg.runs} x {ecfg.trials} trials per object, perception={cfg.perception.mode}\n")
     print(table)
-    if ecfg.wandb_table and "wandb" in cfg.logger.backends:
+    if ecfg.wandb_table and "wandb" in cfg.logger.writers:
         try:
             from siglona.rl.loggers import init_wandb_run
 

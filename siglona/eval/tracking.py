@@ -41,7 +41,7 @@ def warp_tracking(controller, episodes: int, seconds: float, settle: float, devi
     from siglona.envs.task import wrap
 
     cfg = LocomotionConfig(num_envs=episodes, device=device, episode_s=seconds + 1.0, push_interval_s=1e9,
-                           commands=CommandConfig(resample_s=(1e6, 1e6), zero_prob=zero_prob),
+                           commands=CommandConfig(interval_s=(1e6, 1e6), zero_prob=zero_prob),
                            proprio=ProprioConfig(**controller.meta.get("proprio", {})))
     env = LocomotionEnv(cfg, seed=seed)
     td = env.reset()

@@ -244,7 +244,7 @@ class GraphedCollector(CapturedGraph):
     def __init__(self, env, policy, steps: int, exploration_type=None, graph: bool = True, warmup: int = 2):
         from torchrl.envs.utils import ExplorationType
 
-        super().__init__(env.device, graph, warmup, "speed=auto: the CUDA graph of the rollout", "collecting eagerly")
+        super().__init__(env.device, graph, warmup, "speed=auto: the rollout", "collecting eagerly")
         self.env, self.policy, self.steps = env, policy, int(steps)
         if self.steps <= 0:
             raise ValueError(f"steps must be a positive integer, got {steps}")

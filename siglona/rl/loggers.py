@@ -26,7 +26,7 @@ class LoggerConfig:
     # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
     RANGES = {"video_every": ">= 0", "video_fps": ">= 1"}
 
-    backends: list = field(default_factory=lambda: ["csv", "wandb"])
+    writers: list = field(default_factory=lambda: ["csv", "wandb"])
     project: str = "siglona"
     # wandb's mode where WANDB_MODE is unset; null: pass none (wandb's own default, online).
     # WANDB_MODE in the environment always wins over this key.
@@ -36,9 +36,9 @@ class LoggerConfig:
     video_fps: int = 50  # frames per second of logged videos (50: the policy rate, real time)
 
     def __post_init__(self):
-        unknown = set(self.backends) - {"csv", "wandb"}
+        unknown = set(self.writers) - {"csv", "wandb"}
         if unknown:
-            raise ValueError(f"logger.backends: unknown backend(s) {sorted(unknown)}; use csv and/or wandb")
+            raise ValueError(f"logger.writers: unknown writer(s) {sorted(unknown)}; use csv and/or wandb")
         if self.wandb_mode is not None and self.wandb_mode not in WANDB_MODES:
             raise ValueError(f"logger.wandb_mode must be offline, online, disabled or null, got {self.wandb_mode!r}")
         if self.video_fps <= 0:
@@ -162,9 +162,9 @@ class MultiLogger:
         self._pending: dict = {}
         self._pending_step = None
         run_dir = Path(run_dir)
-        if "csv" in cfg.backends:
+        if "csv" in cfg.writers:
             self.loggers.append(_CsvBackend(exp_name, run_dir))
-        if "wandb" in cfg.backends and wandb_mode(cfg.wandb_mode)[1] != "disabled":  # a bad mode raises here
+        if "wandb" in cfg.writers and wandb_mode(cfg.wandb_mode)[1] != "disabled":  # a bad mode raises here
             try:
                 run_dir.mkdir(parents=True, exist_ok=True)
                 run = init_wandb_run(cfg.wandb_mode, init=wandb_init, name=exp_name, dir=str(run_dir),

@@ -62,7 +62,7 @@ class UpdateGraph(CapturedGraph):
 
     def __init__(self, ppo, graph: bool = True, warmup: int = 2):
         super().__init__(ppo.device, bool(graph) and torch.device(ppo.device).type == "cuda", warmup,
-                         "speed=auto: the CUDA graph of the update", "updating eagerly")
+                         "speed=auto: the update", "updating eagerly")
         self.ppo = ppo
         self.updates = 0
         self._static: TensorDictBase | None = None
