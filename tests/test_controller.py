@@ -59,7 +59,7 @@ def test_shipped_controller_stands_and_walks_for_10_s():
 @pytest.mark.skipif(not shipped_controller_path().is_file(), reason="no controller shipped yet")
 @torch.no_grad()
 def test_compiled_controlled_go2_reset_equals_eager():
-    # ControlledGo2.compile_reset (task.compile_reset): the Go2's state and fields and the
+    # ControlledGo2.compile_reset (the speed plan's compile_reset): the Go2's state and fields and the
     # controller's first history through torch.compile, from the same draws, equal the eager reset;
     # the worlds outside the mask keep their history. Then compile_controller's step.
     from siglona.config import CompiledOrEager
@@ -89,7 +89,7 @@ def test_compiled_controlled_go2_reset_equals_eager():
     assert (eager.proprio.buffer[1] > 6.0).any()  # the world outside the mask kept its history
     frames = eager.proprio.buffer[mask]  # a reset world's history: its first frame, five times
     assert torch.equal(frames, frames[:, :1].expand_as(frames))
-    for b in bases:  # the compiled controller step (task.compile_controller): same targets, same physics
+    for b in bases:  # the compiled controller step (the plan's compile_controller): same targets, same physics
         b.noise_gen = torch.Generator().manual_seed(4)
         for _ in range(3):
             b.apply_commands(torch.tensor([[0.3, 0.1, -0.2, 0.1]]).expand(4, 4))

@@ -117,8 +117,8 @@ def test_sync_debug_names_where_an_op_waited_and_passes_other_warnings_on():
 
 def test_sync_debug_does_not_count_the_modes_own_notice():
     """Turning the mode on warns once a process that the mode is a prototype ("... does not yet
-    detect all synchronizing operations"): that is no op of the rollout. It matched a search for
-    "synchroniz" and turned every graph of the thirty-fifth session's H100 off."""
+    detect all synchronizing operations"): that is no op of the rollout, and a search for
+    "synchroniz" alone would turn every graph off."""
     import warnings
 
     notice = ("Synchronization debug mode is a prototype feature and does not yet detect all "
@@ -138,8 +138,8 @@ def _code_at(filename, source):
 
 def test_sync_debug_shows_libraries_of_an_env_inside_a_folder_named_torch():
     """The GPU image keeps its packages in /opt/torch/.venv: tensordict's frames there are shown
-    (a filter on "/torch/" in the path hid them, and the thirty-fifth session's H100 run named only
-    the caller of the collector), the frames of torch's own package are not."""
+    (a filter on "/torch/" in the path would hide them and name only the caller of the
+    collector), the frames of torch's own package are not."""
     import os
     import warnings
 
@@ -529,18 +529,14 @@ def test_graph_replays_equal_the_eager_rollouts(masked_reset, warp_perception, b
         if graph:
             assert col.captured, "the capture fell back to eager"
     # two eager runs show how far the GPU's own nondeterminism (contact order, atomics) moves a
-    # rollout; the replay must stay within twice that, or within 5e-4 of the key's scale. One
-    # pair of eager runs underestimates the spread: on an H200 (thirty-seventh session) two
-    # correct runs, eager and eager kernels on a side stream, differed by up to 6e-4 in
-    # `proprio` within 24 steps, while this pair differed by 7.7e-5 where the replay was 6.9e-4
-    # off. The stale reads this test found (0.041 in critic_obs, 0.096 in sigma_points, 0.010 in
-    # T_world_cam, from the first step) are above it at the scales of those keys.
-    # One world of the 64 may part: on an H200 (forty-sixth session) world 1 alone parted from
-    # the first replay's second step, by 0.0241 in `proprio` where the eager pair differed by
-    # 2.2e-4 (one of two runs of `[warp-perception]`); in a `between` run the eager pair itself
-    # differed by 0.031; the forty-fourth session's failure on an H100 was the same 0.0241 at the
-    # first replay. A contact that closes or not on a rounding. A stale read is wrong wherever the
-    # stale tensor is read: in every world, or in every world that resets (64 / 15 at each step).
+    # rollout; the replay must stay within twice that, or within 5e-4 of the key's scale (one
+    # pair of eager runs underestimates the spread: two correct runs can differ by up to 6e-4 in
+    # `proprio` within 24 steps). A stale read of state is larger at the scales of the keys it
+    # touches (0.01-0.1 in critic_obs, sigma_points, T_world_cam, from the first step).
+    # One world of the 64 may part: a contact that closes or not on a rounding moves one world's
+    # `proprio` by a few hundredths from then on, as it can between two eager runs. A stale read
+    # is wrong wherever the stale tensor is read: in every world, or in every world that resets
+    # (64 / 15 at each step).
     worst, parted = _within_eager_spread(batches, parted=1)
     # sorted on the numbers: keys are strings or tuples, which do not compare with each other
     print("largest differences to the eager run (graph, eager again, batch, key):",
