@@ -62,12 +62,12 @@ def metadata(exported, state: dict, shapes) -> dict:
 def export(checkpoint: str | Path, out_dir: str | Path, onnx: bool = True) -> dict[str, Path]:
     """Write ``actor.pt`` (TorchScript, metadata in its extra file ``siglona.json``) and, if the
     ``onnx`` package is present, ``actor.onnx`` (metadata in ``metadata_props``)."""
-    from siglona.eval.table1 import _actor_from_state
+    from siglona.eval.table1 import actor_from_state
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     state = load_checkpoint(checkpoint, map_location="cpu")
-    actor = _actor_from_state(state)
+    actor = actor_from_state(state)
     exported = export_actor(actor).eval()
     if exported.recurrent:
         raise ValueError("exporting recurrent (gru) actors is not supported yet")

@@ -448,7 +448,7 @@ def policy_specs(train_cfg: dict):
     return obs, Bounded(-bound.expand(1, 4), bound.expand(1, 4), (1, 4))
 
 
-def _actor_from_state(state: dict):
+def actor_from_state(state: dict):
     """The trained actor of a checkpoint (with its normaliser), on the CPU."""
     from siglona.modules import build_policy
 
