@@ -208,6 +208,8 @@ def test_train_py_runs_with_the_default_device_and_speed_on_a_cpu(tmp_path):
     config = json.loads((run / "config.json").read_text())
     assert (config["device"], config["speed"], config["env"]["num_envs"]) == ("auto", "auto", 16)
     assert [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    png = (run / "curves.png").read_bytes()  # the run's learning curves beside its metrics
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
 
 def _flat(d, prefix=""):
