@@ -69,7 +69,7 @@ def test_resolution_order(monkeypatch, tmp_path, isolated):
 
 
 def test_checkout_folder_is_found_beside_this_checkout():
-    assert scans.checkout_objects_dir() == SHARED_OBJECTS.resolve()
+    assert scans.checkout_objects_dir().resolve() == SHARED_OBJECTS.resolve()
 
 
 def test_first_use_fetches_into_the_cache(monkeypatch, tmp_path, isolated):
