@@ -58,6 +58,18 @@ class CompiledOrEager:
         return out
 
 
+def flatten(d: Mapping, prefix: str = "") -> dict:
+    """A nested mapping as one level of dotted keys: ``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
 def to_container(cfg: Any) -> Any:
     """Plain Python containers from an OmegaConf node (resolved), or the value itself."""
     if OmegaConf is not None and isinstance(cfg, (DictConfig, ListConfig)):

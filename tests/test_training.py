@@ -13,7 +13,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from siglona.checkpoint import load_checkpoint
-from siglona.config import ConfigError
+from siglona.config import ConfigError, flatten
 from siglona.modules import build_policy
 from siglona.rl.ppo import PPO, PPOConfig
 from siglona.rl.trainer import Trainer
@@ -212,17 +212,6 @@ def test_train_py_runs_with_the_default_device_and_speed_on_a_cpu(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
 
-def _flat(d, prefix=""):
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flat(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 @pytest.mark.parametrize("experiment,expected", [
     ("no_hint", {"task.reward.use_hint": False}),
     ("no_asc", {"task.asc.enabled": False}),
@@ -234,8 +223,8 @@ def _flat(d, prefix=""):
 def test_each_experiment_differs_from_siglona_only_where_intended(experiment, expected):
     from omegaconf import OmegaConf
 
-    base = _flat(OmegaConf.to_container(_cfg(["+experiment=siglona"]), resolve=False))
-    other = _flat(OmegaConf.to_container(_cfg([f"+experiment={experiment}"]), resolve=False))
+    base = flatten(OmegaConf.to_container(_cfg(["+experiment=siglona"]), resolve=False))
+    other = flatten(OmegaConf.to_container(_cfg([f"+experiment={experiment}"]), resolve=False))
     diff = {k: other.get(k) for k in set(base) | set(other) if base.get(k) != other.get(k)}
     diff.pop("run_name")
     assert diff == expected

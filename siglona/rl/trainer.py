@@ -24,7 +24,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
 from siglona.checkpoint import check_policy_checkpoint, load_checkpoint, save_checkpoint, stored_config
-from siglona.config import ConfigError, from_dict, to_container
+from siglona.config import ConfigError, flatten, from_dict, to_container
 from siglona.envs.pipeline import make_env
 from siglona.rl.ppo import PPO, PPOConfig
 from siglona.runtime import apply_matmul_precision, git_commit, resolve_device
@@ -246,17 +246,6 @@ def continue_metrics(run_dir: Path, source: Path, iteration: int) -> None:
     os.replace(tmp, target)
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def _architecture(config: dict) -> dict:
     """The policy keys that shape its parameters (not how its forward is computed)."""
     policy = {k: dict(v) if isinstance(v, dict) else v for k, v in config.get("policy", {}).items()}
@@ -276,11 +265,11 @@ def check_resume(state: dict, config: dict, path) -> dict:
                             run_name=config.get("run_name"))
     old = stored_config(state)
     if _architecture(old) != _architecture(config):
-        a, b = _flatten(_architecture(old)), _flatten(_architecture(config))
+        a, b = flatten(_architecture(old)), flatten(_architecture(config))
         diff = ", ".join(f"policy.{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(set(a) | set(b))
                          if a.get(k) != b.get(k))
         raise ConfigError(f"resume={path}: its policy has another architecture ({diff})")
-    a, b = _flatten(without_speed_keys(old)), _flatten(without_speed_keys(config))
+    a, b = flatten(without_speed_keys(old)), flatten(without_speed_keys(config))
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b))
             if a.get(k) != b.get(k) and k.split(".")[0] not in RUN_KEYS}
 
