@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]  # tests, this checkout
 from test_training import PointMass  # noqa: E402
 
 from siglona.checkpoint import load_checkpoint  # noqa: E402
