@@ -25,6 +25,8 @@ from siglona.envs.controller import CONTROLLER_FORMATS, load_controller
 from siglona.envs.go2 import ProprioConfig
 from siglona.envs.locomotion import CommandConfig, LocomotionConfig, LocomotionEnv
 from siglona.envs.robot import RobotConfig, build_go2_model
+from siglona.envs.sim import SimConfig
+from siglona.speed import SPEEDS, SpeedPlan, resolve_speed
 
 
 def _summary(err_sq: np.ndarray, falls: np.ndarray) -> dict:
@@ -35,14 +37,16 @@ def _summary(err_sq: np.ndarray, falls: np.ndarray) -> dict:
 
 @torch.no_grad()
 def warp_tracking(controller, episodes: int, seconds: float, settle: float, device: str, seed: int = 0,
-                  zero_prob: float = 0.1):
-    """Tracking errors on MuJoCo Warp, one episode per world."""
+                  zero_prob: float = 0.1, speed: SpeedPlan | None = None):
+    """Tracking errors on MuJoCo Warp, one episode per world; the physics in the form of the
+    speed plan (default: ``speed=auto``'s on ``device``)."""
     from siglona.envs.rotations import euler_zyx
     from siglona.envs.task import wrap
 
     cfg = LocomotionConfig(num_envs=episodes, device=device, episode_s=seconds + 1.0, push_interval_s=1e9,
                            commands=CommandConfig(interval_s=(1e6, 1e6), zero_prob=zero_prob),
-                           proprio=ProprioConfig(**controller.meta.get("proprio", {})))
+                           proprio=ProprioConfig(**controller.meta.get("proprio", {})),
+                           sim=SimConfig(graph=(speed or resolve_speed("auto", device, quiet=True)).physics_graph))
     env = LocomotionEnv(cfg, seed=seed)
     td = env.reset()
     steps = int(round(seconds / env.dt))
@@ -147,6 +151,7 @@ def main(argv=None):
                          "for trusted files only; needs --obs-size)")
     ap.add_argument("--obs-size", type=int, default=None, help="input width of a TorchScript controller")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--speed", default="auto", choices=SPEEDS, help="the speed plan (siglona.speed)")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--settle", type=float, default=2.0)
@@ -158,7 +163,8 @@ def main(argv=None):
                            controller_format=args.controller_format)
     out = {"device": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
            "controller": ctrl.meta.get("path"), "commit": ctrl.meta.get("commit")}
-    out["warp"] = warp_tracking(ctrl, args.episodes, args.seconds, args.settle, args.device, zero_prob=args.zero_prob)
+    out["warp"] = warp_tracking(ctrl, args.episodes, args.seconds, args.settle, args.device, zero_prob=args.zero_prob,
+                                speed=resolve_speed(args.speed, args.device))
     if args.c_episodes > 0:
         out["mujoco_c"] = mujoco_c_tracking(ctrl.to("cpu"), args.c_episodes, args.seconds, args.settle)
     print(json.dumps(out, indent=2))
