@@ -256,3 +256,13 @@ def test_users_container_mesh_gives_release_tasks(tmp_path, container):
     # the cup stands upright: its opening up, its bottom on the floor
     assert torch.allclose(base.obj_rot[obj == 0][:, 2, 2], torch.ones(1))
     assert torch.allclose(base.obj_pos[obj == 0][:, 2], torch.full((1,), 0.05), atol=1e-6)
+
+
+def test_a_scans_generic_file_name_is_labelled_by_its_folder(tmp_path):
+    box = trimesh.creation.box(extents=(0.1, 0.05, 0.04))
+    (tmp_path / "mug").mkdir()
+    box.export(tmp_path / "mug" / "visual.ply")
+    box.export(tmp_path / "tray.stl")
+    labels, _ = single_object_entries([str(tmp_path / "mug" / "visual.ply"), str(tmp_path / "tray.stl"),
+                                       {"path": str(tmp_path / "mug" / "visual.ply"), "name": "cup"}])
+    assert labels == ["mug", "tray", "cup"]

@@ -11,7 +11,8 @@ entry is one of
 * a mapping ``{path: FILE_OR_FOLDER, scale: 0.001, container: true|false|auto, name: LABEL}``
   (only ``path`` is required): ``scale`` multiplies the vertices, ``container: true`` makes the
   mesh a release target (its opening at +z), ``auto`` decides by
-  :func:`siglona.envs.objects.has_open_top`, and ``name`` labels it (default: the file's stem).
+  :func:`siglona.envs.objects.has_open_top`, and ``name`` labels it (default: the file's stem, or its folder's name for a
+  ``visual.ply`` / ``collision.obj`` and the like).
 
 On the Hydra command line: ``task.objects.names='[/data/mug.obj,{path:/data/mm,scale:0.001}]'``.
 
@@ -124,13 +125,22 @@ def _folder_files(folder: Path, where: str) -> list[Path]:
     return files
 
 
+# file names that say nothing of the object (a scan's folder holds visual.ply and collision.obj):
+# such a file is labelled by its folder
+_GENERIC_STEMS = ("visual", "collision", "mesh", "model", "scan")
+
+
+def _stem(path: Path) -> str:
+    return path.parent.name if path.stem.lower() in _GENERIC_STEMS and path.parent.name else path.stem
+
+
 def _path_entries(raw, where: str, scale=1.0, container=False, label=None) -> list[ObjectEntry]:
     p = Path(str(raw)).expanduser()
     if p.is_dir():
-        return [ObjectEntry(f.stem if label is None else f"{label}/{f.stem}", path=str(f), scale=scale,
+        return [ObjectEntry(_stem(f) if label is None else f"{label}/{_stem(f)}", path=str(f), scale=scale,
                             container=container) for f in _folder_files(p, where)]
     if p.is_file():
-        return [ObjectEntry(p.stem if label is None else label, path=str(p), scale=scale, container=container)]
+        return [ObjectEntry(_stem(p) if label is None else label, path=str(p), scale=scale, container=container)]
     raise FileNotFoundError(f"{where}: mesh file or folder {p} does not exist")
 
 
