@@ -64,8 +64,6 @@ def git_commit() -> str:
         return "unknown"
 
 
-
-
 def input_errors_as_one_line(fn):
     """Run ``fn`` (an entry point); an error in what the user gave (a config value, a checkpoint
     or object file, a missing file) is printed as one line naming it, and the process exits with

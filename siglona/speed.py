@@ -133,16 +133,11 @@ def resolve_speed(speed: str, device, recurrent: bool = False, world_size: int =
     return plan
 
 
-def speed_of(cfg) -> str:
-    """The ``speed`` key of a run config (``auto`` where a config has none)."""
-    return str(cfg.get("speed", "auto")) if hasattr(cfg, "get") else "auto"
-
-
 def plan_for(cfg, device, world_size: int = 1, quiet: bool = False) -> SpeedPlan:
     """:func:`resolve_speed` for a run config: its ``speed`` and its policy's encoder."""
-    policy = cfg.get("policy", None) if hasattr(cfg, "get") else None
-    encoder = policy.get("encoder", "tcn") if policy is not None and hasattr(policy, "get") else "tcn"
-    return resolve_speed(speed_of(cfg), device, recurrent=encoder == "gru", world_size=world_size, quiet=quiet)
+    encoder = (cfg.get("policy") or {}).get("encoder", "tcn")
+    return resolve_speed(str(cfg.get("speed", "auto")), device, recurrent=encoder == "gru",
+                         world_size=world_size, quiet=quiet)
 
 
 # Keys through which a run config once chose speed parts one by one; a stored run config (the

@@ -135,9 +135,8 @@ def _held_measurement_as_sigma():
     return RenameTransform(in_keys=["sigma_meas"], out_keys=["sigma_points"], create_copy=True)
 
 
+# the env's speed parts, which the speed plan sets: never from a task config
 SPEED_KEYS = ("compile", "compile_mode", "compile_reset", "compile_controller", "masked_reset", "warp_perception")
-
-
 ENV_KEYS = ("num_envs", "sim")
 
 

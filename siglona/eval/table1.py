@@ -221,14 +221,11 @@ def bar_chart(rows: dict[str, dict[str, dict]], objects, path: Path) -> bool:
 
 def load_policy_from_checkpoint(path: str | Path, env, device):
     """The actor of a training checkpoint, rebuilt from the config saved in it."""
+    from siglona.checkpoint import load_policy_checkpoint, stored_config
     from siglona.modules import build_policy
-    from siglona.checkpoint import load_checkpoint
 
-    state = load_checkpoint(path, map_location=device)
-    meta = state.get("meta", {})
-    if "config" not in meta:
-        raise ValueError(f"{path} holds no training config (meta.config); was it written by siglona.rl.ppo?")
-    train_cfg = json.loads(meta["config"])
+    state = load_policy_checkpoint(path, map_location=device, task="siglona")
+    train_cfg = stored_config(state)
     parts = build_policy(train_cfg["policy"], env.action_spec, observation_spec=env.observation_spec)
     parts.actor.load_state_dict(state["actor"])
     parts.critic.load_state_dict(state["critic"])  # the GRU rollout policy runs the critic's encoder
