@@ -12,8 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import torch
-
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 
 from siglona.config import ConfigError, from_dict, to_container
