@@ -407,7 +407,7 @@ def train(cfg, run_dir: str | Path):
     trainer.meta = {"config": json.dumps({k: v for k, v in resolved.items() if k != "world_size"}),
                     "commit": resolved["commit"]}
     if state is not None:
-        trainer.load_state_dict({k: (v.to(device) if torch.is_tensor(v) else v) for k, v in state.items()}, lr=lr)
+        trainer.load_state_dict(state, lr=lr)  # load_state_dict copies each tensor onto its parameter's device
         if rank == 0:
             continue_metrics(run_dir, Path(cfg.resume).parent / "metrics.jsonl", trainer.iteration)
     if rank == 0:
