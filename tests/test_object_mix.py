@@ -21,13 +21,18 @@ SHARED_OBJECTS = Path(__file__).resolve().parents[1].parent / "shared" / "object
 needs_scans = pytest.mark.skipif(not SHARED_OBJECTS.is_dir(), reason="../shared/objects not present")
 
 
-def reference_task(ext, container, vertical, aperture=0.12):
-    """The reference's rule in float64 NumPy: release for containers; long = lying (not stood on
-    end) AND longest > aperture AND second-longest / longest <= 0.6; short otherwise."""
-    e = np.sort(np.asarray(ext, dtype=np.float64))[::-1]
+def reference_task(ext, container, rot=None, aperture=0.12):
+    """The reference's rule in float64 NumPy: release for containers; long = lying (the longest
+    side, turned by the resting rotation ``rot``, within 60 degrees of horizontal) AND longest >
+    aperture AND second-longest / longest <= 0.6; short otherwise."""
+    ext = np.asarray(ext, dtype=np.float64)
+    e = np.sort(ext)[::-1]
     if container:
         return TASK_RELEASE
-    long = (not vertical) and e[0] > aperture and not (e[1] / e[0] > 0.6)
+    axis = np.eye(3)[int(np.argmax(ext))]
+    up = (np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64)) @ axis
+    lying = abs(up[2]) < 0.5
+    long = lying and e[0] > aperture and not (e[1] / e[0] > 0.6)
     return TASK_LONG if long else TASK_SHORT
 
 
@@ -53,26 +58,41 @@ def _write_cup(path: Path, scale=1.0) -> Path:
 
 # ---------------------------------------------------------------------------- task-type rule
 def test_task_type_rule_on_constructed_extents():
-    cases = [  # extents, container, vertical
-        ((0.05, 0.18, 0.05), False, False),   # lying long cuboid: long
-        ((0.05, 0.05, 0.18), False, True),    # the same stood on end: short
-        ((0.13, 0.079, 0.05), False, False),  # ratio 0.608: isotropic, short
-        ((0.13, 0.077, 0.05), False, False),  # ratio 0.592: long
-        ((0.11, 0.03, 0.03), False, False),   # fits the aperture: short
-        ((0.08, 0.08, 0.08), False, False),   # sphere-like: short
-        ((0.2, 0.3, 0.15), True, False),      # container: release
-        ((0.05, 0.05, 0.18), True, True),     # container flag wins
-        ((0.121, 0.05, 0.04), False, False),  # just over the aperture: long
+    cases = [  # extents (object frame, +z up at rest), container
+        ((0.05, 0.18, 0.05), False),   # lying long cuboid: long
+        ((0.05, 0.05, 0.18), False),   # the same stood on end: short
+        ((0.066, 0.039, 0.162), False),  # an upright bottle (the scanned conditioner): short
+        ((0.13, 0.079, 0.05), False),  # ratio 0.608: isotropic, short
+        ((0.13, 0.077, 0.05), False),  # ratio 0.592: long
+        ((0.11, 0.03, 0.03), False),   # fits the aperture: short
+        ((0.08, 0.08, 0.08), False),   # sphere-like: short
+        ((0.2, 0.3, 0.15), True),      # container: release
+        ((0.05, 0.05, 0.18), True),    # container flag wins
+        ((0.121, 0.05, 0.04), False),  # just over the aperture: long
     ]
     ext = torch.tensor([c[0] for c in cases])
     cont = torch.tensor([c[1] for c in cases])
-    vert = torch.tensor([c[2] for c in cases])
-    got = task_type(ext, cont, 0.12, vert).tolist()
+    got = task_type(ext, cont, 0.12).tolist()
     assert got == [reference_task(*c) for c in cases]
-    assert got == [TASK_LONG, TASK_SHORT, TASK_SHORT, TASK_LONG, TASK_SHORT, TASK_SHORT, TASK_RELEASE,
-                   TASK_RELEASE, TASK_LONG]
-    # without the vertical flag every object counts as lying
-    assert task_type(ext[:2], cont[:2], 0.12).tolist() == [TASK_LONG, TASK_LONG]
+    assert got == [TASK_LONG, TASK_SHORT, TASK_SHORT, TASK_SHORT, TASK_LONG, TASK_SHORT, TASK_SHORT,
+                   TASK_RELEASE, TASK_RELEASE, TASK_LONG]
+    # the resting rotation decides what lies: the bottle on its side (x up) and the lying cuboid
+    # turned upright (y up); tilted 65 degrees from upright the bottle lies, at 55 it stands
+    def rot_x(a):
+        c, s_ = np.cos(a), np.sin(a)
+        return np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+
+    def rot_z(a):
+        c, s_ = np.cos(a), np.sin(a)
+        return np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+
+    x_up = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], dtype=np.float64)  # object z -> world x
+    rots = [rot_z(0.7) @ x_up, rot_x(np.pi / 2), rot_x(np.radians(65.0)), rot_x(np.radians(55.0))]
+    exts = [(0.066, 0.039, 0.162), (0.05, 0.18, 0.05), (0.066, 0.039, 0.162), (0.066, 0.039, 0.162)]
+    R = torch.tensor(np.stack(rots), dtype=torch.float32)
+    got = task_type(torch.tensor(exts), torch.zeros(4, dtype=torch.bool), 0.12, R).tolist()
+    assert got == [reference_task(e, False, r) for e, r in zip(exts, rots)]
+    assert got == [TASK_LONG, TASK_SHORT, TASK_LONG, TASK_SHORT]
 
 
 # ---------------------------------------------------------------------------- the default mix
@@ -102,12 +122,16 @@ def test_default_siglona_set_is_the_paper_mix():
         item = ob.SCANNED_OBJECTS[bank.names[i]]
         ref = ob.load_mesh(SHARED_OBJECTS / item / ob.SCAN_FILES[item][0], num_points=10)
         np.testing.assert_allclose(bank.extents[i].numpy(), ref.extents, atol=1e-7)
-    # the env's task types follow the rule, scans included (e.g. shampoo long, apple short)
+    # the env's task types follow the rule, scans included: the lying shampoo and sugar box long,
+    # the upright conditioner, cleanser and glue short, as the apple and the bowl
     tt = bank.task_type(obj, 0.12).tolist()
-    assert tt == [reference_task(bank.extents[i].numpy(), cont[i], vert[i]) for i in range(n)]
+    assert tt == [reference_task(bank.extents[i].numpy(), cont[i]) for i in range(n)]
     by_name = {bank.names[i]: tt[i] for i in scans}
-    assert by_name["shampoo"] == TASK_LONG and by_name["conditioner"] == TASK_LONG
+    assert by_name["shampoo"] == TASK_LONG and by_name["sugar_box"] == TASK_LONG
+    assert by_name["conditioner"] == by_name["cleanser"] == by_name["glue_2"] == TASK_SHORT
     assert by_name["plastic_apple"] == TASK_SHORT and by_name["bowl"] == TASK_SHORT
+    # the standing copies of cuboids and cylinders are short by the same rule
+    assert all(tt[i] == TASK_SHORT for i in np.flatnonzero(vert))
 
 
 @needs_scans
@@ -256,6 +280,24 @@ def test_users_container_mesh_gives_release_tasks(tmp_path, container):
     # the cup stands upright: its opening up, its bottom on the floor
     assert torch.allclose(base.obj_rot[obj == 0][:, 2, 2], torch.ones(1))
     assert torch.allclose(base.obj_pos[obj == 0][:, 2], torch.full((1,), 0.05), atol=1e-6)
+
+
+def test_env_task_type_follows_the_resting_pose(tmp_path):
+    """With random_up_axis a brick rests on any face: the env's task is long exactly where the
+    brick's long side lies flat in the resting rotation it placed (float64 reference)."""
+    from siglona.envs.pipeline import make_siglona_env
+
+    brick = _write_box(tmp_path / "brick.stl", (0.05, 0.2, 0.06))
+    cfg = _compose("env.num_envs=48", "task.base=ideal", "task.objects.mix=none", f"task.objects.names=[{brick}]",
+                   "task.objects.random_up_axis=true", "task.spawn.release_prob=0", "task.stagger_start=false")
+    env = make_siglona_env(cfg, "cpu")
+    env.set_seed(3)
+    td = env.reset()
+    base = env.base_env
+    rots = base.obj_rot.double().numpy()
+    expect = [reference_task((0.05, 0.2, 0.06), False, r) for r in rots]
+    assert base.task.tolist() == expect and td["task_type"].tolist() == expect
+    assert TASK_LONG in expect and TASK_SHORT in expect  # both poses drawn
 
 
 def test_a_scans_generic_file_name_is_labelled_by_its_folder(tmp_path):

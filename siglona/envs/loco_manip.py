@@ -335,7 +335,7 @@ class LocoManipEnv(BatchedEnv):
         rot = self.bank.resting_rotation(obj, state[:, 4].long(), state[:, 3])
         ext = self.bank.extents[obj]
         pos = torch.stack([state[:, 1], state[:, 2], self.bank.resting_height(obj, rot)], -1)
-        ttype = self.bank.task_type(obj, self.cfg.geometry.aperture)
+        ttype = self.bank.task_type(obj, self.cfg.geometry.aperture, rot)
         # The approach of tau_short / tau_release looks from the uniform start (the origin).
         tgt = optimal_pose(pos, rot, ext, ttype, torch.zeros_like(pos[:, :2]), self.cfg.geometry)
         m1, m2 = mask.unsqueeze(-1), mask.view(-1, 1, 1)

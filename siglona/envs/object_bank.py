@@ -23,7 +23,9 @@ Placement and task rules (the reference's): every object rests with its own +z u
 yaw. Scans and the user's meshes keep the pose of their file; a cuboid or cylinder lies on its
 side, and with probability ``vertical_prob`` (0.01) stands on end instead (those draws are
 separate bank entries, :func:`siglona.envs.objects.stand_on_end`). The task type of an object is
-:func:`siglona.envs.task.task_type` of its extents, container flag and ``vertical`` flag.
+:func:`siglona.envs.task.task_type` of its extents, container flag and resting pose: a
+long-axis grasp only while its longest side lies flat (an upright scanned bottle is a short-axis
+grasp, as a cylinder stood on end).
 
 Draws (:meth:`ObjectBank.sample_from`): a release episode draws a container, any other a
 graspable object. Every entry of the mix and of ``names`` is one *group* (``scanned`` and a
@@ -340,6 +342,7 @@ class ObjectBank:
         """Centre height that puts the bounding box on the floor."""
         return 0.5 * (rot[:, 2, :].abs() * self.extents[obj]).sum(-1)
 
-    def task_type(self, obj: torch.Tensor, aperture: float) -> torch.Tensor:
-        """:func:`siglona.envs.task.task_type` of the objects ``obj`` [N]."""
-        return _task_type(self.extents[obj], self.is_container[obj], aperture, self.is_vertical[obj])
+    def task_type(self, obj: torch.Tensor, aperture: float, rot: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`siglona.envs.task.task_type` of the objects ``obj`` [N] resting with rotation
+        ``rot`` [N, 3, 3] (default: their own +z up)."""
+        return _task_type(self.extents[obj], self.is_container[obj], aperture, rot)

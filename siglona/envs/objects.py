@@ -102,7 +102,8 @@ PAPER_OBJECTS = ("cuboid", "apple", "sugar", "sphere", "conditioner", "shampoo",
 #: Task of each table-1 object as the paper's table groups them: short-axis grasp, long-axis grasp
 #: or release into a container. The env assigns task types by the reference's rule instead
 #: (:func:`siglona.envs.task.task_type`), under which the sugar box (0.176 m long, second side
-#: 0.53 of that) is a long-axis grasp and a sphere (at most 0.08 m across) a short-axis one.
+#: 0.53 of that, lying) is a long-axis grasp, and a sphere (at most 0.08 m across) and the
+#: conditioner (standing on its long side) short-axis ones.
 PAPER_TASKS = {
     "cuboid": "short",
     "apple": "short",

@@ -9,10 +9,9 @@ Frames and conventions (world z-up):
 * The end-effector (EE) is the gripper centre, rigidly fixed to the base at ``gripper_center``
   (0.41, 0, -0.07) m; its pose is (position, base yaw, base pitch); positive pitch is nose down.
 * The approach direction ``u`` is a horizontal unit vector pointing from the robot's side towards
-  the object. ``tau_short`` (no long side across the aperture, see :func:`task_type`) and
+  the object. ``tau_short`` (no lying long side across the aperture, see :func:`task_type`) and
   ``tau_release`` approach along the line from the robot's start to the object; ``tau_long``
-  approaches orthogonally to the long axis when that axis lies flat (the side facing the robot's
-  start), else like ``tau_short``.
+  approaches orthogonally to its (lying) long axis, from the side facing the robot's start.
 * The optimal EE position stands ``offset`` (0.05 short, 0.07 long, 0.10 release, facts sheet)
   outside the object's support along ``u``: p* = c - (h_u + offset) u, with h_u the half-width of
   the object's box along u. Its height is the object centre's for grasps and ``release_height``
@@ -70,17 +69,23 @@ ISOTROPY_RATIO = 0.6
 
 
 def task_type(extents: torch.Tensor, is_container: torch.Tensor, aperture: float,
-              vertical: torch.Tensor | None = None) -> torch.Tensor:
+              R_obj: torch.Tensor | None = None) -> torch.Tensor:
     """Task type per object (long [N]), the reference's rule: tau_release for containers;
-    tau_long for an object that is not stood on end (``vertical`` [N], default none is), whose
-    longest side exceeds ``aperture`` and that is not isotropic (second-longest / longest side
-    <= :data:`ISOTROPY_RATIO`); tau_short otherwise. ``extents`` [N, 3]."""
+    tau_long for an object that lies (its longest side horizontal), whose longest side exceeds
+    ``aperture`` and that is not isotropic (second-longest / longest side <= :data:`ISOTROPY_RATIO`);
+    tau_short otherwise. ``extents`` [N, 3] in the object's frame; ``R_obj`` [N, 3, 3] its resting
+    rotation (object -> world; default: the object's own +z up). An upright bottle is a short-axis
+    grasp: a vertical long axis gives no horizontal direction to approach across."""
     top2 = extents.topk(2, dim=-1).values
     longest, second = top2[:, 0], top2[:, 1]
     isotropic = second > ISOTROPY_RATIO * longest
-    long = (longest > aperture) & ~isotropic
-    if vertical is not None:
-        long = long & ~vertical
+    idx = extents.argmax(-1)
+    if R_obj is None:
+        up = (idx == 2).to(extents.dtype)
+    else:  # world z component of the longest axis
+        up = torch.gather(R_obj[:, 2, :], 1, idx.view(-1, 1)).squeeze(1)
+    lying = up.abs() < 0.5  # the same test as approach_direction's ``flat``
+    long = (longest > aperture) & ~isotropic & lying
     t = torch.where(long, TASK_LONG, TASK_SHORT)
     return torch.where(is_container, TASK_RELEASE, t).long()
 
