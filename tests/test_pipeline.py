@@ -77,17 +77,18 @@ def test_sim50_delay_is_at_most_50ms():
 @pytest.mark.parametrize("stagger", [True, False])
 def test_first_episodes_staggered_and_not_counted(stagger):
     # 0.4 s episodes = 20 steps. With stagger_start the first episode of each world ends after a
-    # random number of steps and is left out of the statistics; every later one is counted.
+    # random number of steps (1-20); no episode that ends within the first 20 steps counts (the
+    # first episodes, and second ones that end early), every one ending later does.
     env = _env("sim50", ["env.num_envs=32", "task.episode_s=0.4"], stagger=stagger)
     td = env.rollout(45, break_when_any_done=False)
     done = td["next", "done"].squeeze(-1)  # [32, 45]
     first_end = done.float().argmax(1)  # step index of each world's first done
     assert done.any(1).all()
-    later = done.sum() - 32  # dones after each world's first one
     stats = env.base_env.pop_stats()
     if stagger:
         assert len(set(first_end.tolist())) > 5  # the first episodes end at many different steps
-        assert stats["episodes"] == pytest.approx(float(later))
+        assert (first_end < 20).all()
+        assert stats["episodes"] == pytest.approx(float(done[:, 20:].sum())) and stats["episodes"] > 0
     else:
         assert stats["episodes"] == pytest.approx(float(done.sum()))
         # nothing terminates early here unless it succeeded or fell: timeouts all at step 19
@@ -312,6 +313,38 @@ def test_success_end_bootstraps_unless_terminal(success_end):
     r = nxt["reward"][:, -1, 0].double()
     expected = r + (0.0 if terminal else 0.9 * value)
     torch.testing.assert_close(out["value_target"][:, -1, 0].double(), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_short_episodes_inside_the_first_episode_length_not_counted():
+    """Success bounds that every pose meets and a 0.1 s hold: every episode succeeds after 5
+    steps, so the staggered worlds end several episodes inside the first 20 steps. Only those
+    ending after step 20 count, all successes, each 5 steps long."""
+    env = _env("sim50", ["env.num_envs=16", "task.episode_s=0.4", "task.success_hold_s=0.1",
+                         "task.geometry.success_bounds=[10,10,10,10]", "task.asc.enabled=false"], stagger=True)
+    td = env.rollout(40, break_when_any_done=False)
+    done, succ = td["next", "done"].squeeze(-1), td["next", "success"].squeeze(-1)
+    assert done[:, :20].sum() > 2 * 16  # beyond the first episodes: short ones inside the window
+    stats = env.base_env.pop_stats()
+    assert stats["episodes"] == pytest.approx(float(done[:, 20:].sum()))
+    assert stats["success_rate"] == pytest.approx(float((done & succ)[:, 20:].sum() / done[:, 20:].sum()))
+    assert stats["success_rate"] == 1.0 and stats["episode_length_s"] == pytest.approx(5 * 0.02)
+
+
+def test_statistics_of_no_episode_are_left_out():
+    """Before any counted episode ends, pop_stats gives no success rate, episode length or reward
+    term (not 0); after one, the mean of exactly those episodes."""
+    env = _env("sim50", ["env.num_envs=8", "task.episode_s=0.4"])
+    env.rollout(5, break_when_any_done=False)
+    stats = env.base_env.pop_stats()
+    assert stats["episodes"] == 0
+    assert not any(k == "success_rate" or k == "episode_length_s" or k.startswith("reward/") for k in stats)
+    td = env.rollout(20, break_when_any_done=False)
+    done = td["next", "done"].squeeze(-1)
+    stats = env.base_env.pop_stats()
+    assert stats["episodes"] == pytest.approx(float(done.sum())) and stats["episodes"] > 0
+    succ = td["next", "success"].squeeze(-1)
+    assert stats["success_rate"] == pytest.approx(float((done & succ).sum() / done.sum()))
+    assert stats["episode_length_s"] > 0 and "reward/r_opt" in stats
 
 
 @pytest.mark.parametrize("starts", ["uniform", "near"])

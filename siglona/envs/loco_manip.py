@@ -108,9 +108,12 @@ class LocoManipConfig:
     # of the episode (a policy learns to do exactly that: r_opt is earned, the hold never completed).
     success_end: str = "truncate"
     # The first episode of each world ends after a random number of steps (uniform in
-    # [1, episode length]) and counts in neither the statistics nor the curriculum, so that the
-    # worlds do not all time out in one burst every episode length (which would swing the
-    # curriculum's running success rate). Off for evaluation.
+    # [1, episode length]), so that the worlds do not all time out in one burst every episode
+    # length (which would swing the curriculum's running success rate). Neither the statistics
+    # nor the curriculum count an episode that ends within the first episode length of steps:
+    # the first episodes, and the second ones short enough to end that early, which are mostly
+    # successes (counting them lifts the running success of a resumed run from 0.49 to 0.87 in
+    # its first 20 iterations). Off for evaluation.
     stagger_start: bool = True
     action_clip: tuple[float, float, float, float] = (0.5, 0.5, 0.5, math.pi / 6)
     action_bound_scale: float = 1.5
@@ -276,9 +279,13 @@ class LocoManipEnv(BatchedEnv):
         self._stats = self._zero_stats()
         self._make_specs()
         self.set_seed(seed)
+        # env steps since the env was built, and the first step whose episode ends count
+        self.steps_taken = torch.zeros((), dtype=torch.long, device=dev)
+        self.count_after = 0
         if cfg.stagger_start:
             self.ep_limit = torch.randint(1, self.max_steps + 1, (n,), device=dev, generator=self.gen)
             self.counted.fill_(False)
+            self.count_after = self.max_steps
 
     # -- specs ---------------------------------------------------------------------------------
     def _make_specs(self):
@@ -548,6 +555,7 @@ class LocoManipEnv(BatchedEnv):
         """Everything of a step after the physics, on tensors only (``compile`` compiles it);
         ``view``: the step's view from the Warp kernel (``warp_perception``)."""
         self.step_count += 1
+        self.steps_taken += 1
         s = self._state(view)
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
         succeeded = self.hold >= self.hold_steps
@@ -570,7 +578,7 @@ class LocoManipEnv(BatchedEnv):
         self.last_action.copy_(action)
         done = terminated | truncated
         failed = fell | (truncated & ~succeeded & is_failure(s["err"], self.cfg.geometry))  # judged at timeout
-        counted = done & self.counted
+        counted = done & self.counted & (self.steps_taken > self.count_after)
         self.asc.record(counted, succeeded, failed, self.init_state)
         self._record(counted, succeeded, failed)
         self.counted |= done
@@ -611,10 +619,11 @@ class LocoManipEnv(BatchedEnv):
         s["running_success"] = self.asc.success_rate
         s = {k: v.tolist() for k, v in s.items()}
         total = sum(s["episodes"])
-        out = {"episodes": total, "episode_length_s": s["length"] / max(total, 1.0) * self.dt,
-               "success_rate": sum(s["success"]) / max(total, 1.0),
-               "asc/p_near": s["p_near"], "asc/p_fail": s["p_fail"], "asc/rho": s["rho"],
+        out = {"episodes": total, "asc/p_near": s["p_near"], "asc/p_fail": s["p_fail"], "asc/rho": s["rho"],
                "asc/running_success": s["running_success"]}
+        if total > 0:  # the means of no episode are left out, not logged as 0
+            out["episode_length_s"] = s["length"] / total * self.dt
+            out["success_rate"] = sum(s["success"]) / total
         for i, name in enumerate(TASK_NAMES):
             if s["episodes"][i] > 0:
                 out[f"success_rate/{name}"] = s["success"][i] / s["episodes"][i]
@@ -626,8 +635,9 @@ class LocoManipEnv(BatchedEnv):
         for i, name in enumerate(TASK_NAMES):
             if s["uniform_episodes"][i] > 0:
                 out[f"uniform/success_rate/{name}"] = s["uniform_success"][i] / s["uniform_episodes"][i]
-        for name, v in zip(self.term_names, s["terms"]):
-            out[f"reward/{name}"] = v / max(total, 1.0)
+        if total > 0:
+            for name, v in zip(self.term_names, s["terms"]):
+                out[f"reward/{name}"] = v / total
         return out
 
     def sync_distributed(self):
