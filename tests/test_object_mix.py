@@ -218,12 +218,36 @@ def test_entry_errors_name_the_key_and_entry(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"empty holds no \.ply / \.obj / \.stl file"):
         parse_entries([str(tmp_path / "empty")])
-    with pytest.raises(ValueError, match="task.objects.mix must be one of paper, procedural, none"):
+    with pytest.raises(ValueError, match="task.objects.mix must be one of paper, paper_half, procedural, none"):
         ObjectSetConfig(mix="ycb")
     with pytest.raises(ValueError, match=r"no objects \(mix=none and names is empty\)"):
         ObjectSetConfig(mix="none")
     with pytest.raises(ValueError, match="vertical_prob must be in"):
         ObjectSetConfig(vertical_prob=1.5)
+
+
+@needs_scans
+def test_half_mix_trains_on_13_scans_and_holds_out_the_rest():
+    """mix=paper_half: the paper's groups with the 13 training scans as one group; the held-out
+    13 are the others, each of the 26 in exactly one half, table 1's four scans in training;
+    every kind of item (bowl, cup, box, bottle, fruit) is in both halves."""
+    train, held = set(ob.SCANNED_TRAIN), set(ob.SCANNED_HELDOUT)
+    assert len(train) == len(held) == 13 and not train & held and train | held == set(ob.SCAN_FILES)
+    assert {ob.SCANNED_OBJECTS[n] for n in ("apple", "sugar", "conditioner", "shampoo")} <= train
+    for word in ("bowl", "cup", "box", "plastic_"):
+        assert any(word in n for n in train) and any(word in n for n in held), word
+    bank = ObjectBank(ObjectSetConfig(mix="paper_half", variants=1, num_points=50), "cpu")
+    assert bank.group_labels == ["cuboid", "sphere", "cylinder", "scanned_train", "box", "basket"]
+    scans = {n for n, g in zip(bank.names, bank.geometries) if g.kind == "scan"}
+    assert scans == train
+    # the scans share one group's quarter of the graspable draws, as in the paper mix
+    m = 100_000
+    u = (torch.arange(m, dtype=torch.float64) + 0.5) / m
+    drawn = bank.sample_from(torch.zeros(m, dtype=torch.bool), u.float())
+    is_scan = torch.tensor([g.kind == "scan" for g in bank.geometries])
+    assert float(is_scan[drawn].float().mean()) == pytest.approx(0.25, abs=1e-3)
+    labels, _ = single_object_entries(["scanned_heldout"])
+    assert labels == list(ob.SCANNED_HELDOUT) and not set(labels) & scans
 
 
 def test_single_object_entries_for_evaluation(tmp_path):

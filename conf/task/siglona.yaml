@@ -13,7 +13,7 @@ controller_obs_size: null # input width of a TorchScript controller
 min_gravity_z: -0.5
 reset_forward: false      # MuJoCo's forward pass after a reset: not needed (the reset observation reads only qpos / qvel; the next step recomputes the rest; same rollout); true for terms that read xpos, contacts or sensors of a reset world
 objects:
-  mix: paper              # paper: cuboid, sphere, cylinder, the 26 scanned items, box, basket (containers); procedural: no scans; none
+  mix: paper              # paper: cuboid, sphere, cylinder, the 26 scanned items, box, basket (containers); paper_half: 13 of the scans (scanned_train); procedural: no scans; none
   names: []               # added to the mix: registry names, mesh files, folders, {path: f.obj, scale: 0.001, container: true|false|auto, name: label}
   variants: 32            # random draws of each procedural shape
   num_points: 1000        # surface points per object

@@ -5,7 +5,9 @@ entry is one of
 
 * a registry name (:func:`siglona.envs.objects.object_names`): a procedural shape (``cuboid``,
   ``sphere``, ``cylinder``; ``box`` and ``basket`` are containers), a scanned item (its
-  ``obj_set`` folder name, or ``apple`` / ``sugar``), or ``scanned`` for all 26 scanned items;
+  ``obj_set`` folder name, or ``apple`` / ``sugar``), ``scanned`` for all 26 scanned items, or
+  ``scanned_train`` / ``scanned_heldout`` for the two halves of 13
+  (:data:`siglona.envs.objects.SCANNED_TRAIN`);
 * a mesh file (any suffix trimesh reads) or a folder, which stands for every ``.ply`` / ``.obj`` /
   ``.stl`` directly in it;
 * a mapping ``{path: FILE_OR_FOLDER, scale: 0.001, container: true|false|auto, name: LABEL}``
@@ -17,7 +19,9 @@ entry is one of
 On the Hydra command line: ``task.objects.names='[/data/mug.obj,{path:/data/mm,scale:0.001}]'``.
 
 Mixes (:data:`MIXES`): ``paper`` (the paper's training distribution: cuboid, sphere, cylinder,
-the 26 scanned items, box, basket), ``procedural`` (the same without the scans) and ``none``.
+the 26 scanned items, box, basket), ``paper_half`` (the same with ``scanned_train`` for the
+scans: evaluate on ``scanned_heldout`` for scans never seen in training), ``procedural`` (the
+same without the scans) and ``none``.
 
 Placement and task rules (the reference's): every object rests with its own +z up, at a random
 yaw. Scans and the user's meshes keep the pose of their file; a cuboid or cylinder lies on its
@@ -53,6 +57,8 @@ __all__ = ["ObjectSetConfig", "ObjectEntry", "ObjectBank", "MIXES", "parse_entri
 #: Named mixes of entries (see the module docstring).
 MIXES = {
     "paper": ("cuboid", "sphere", "cylinder", "scanned", "box", "basket"),
+    # the paper's mix with half of the scans (objects.SCANNED_TRAIN): evaluate on scanned_heldout
+    "paper_half": ("cuboid", "sphere", "cylinder", "scanned_train", "box", "basket"),
     "procedural": ("cuboid", "sphere", "cylinder", "box", "basket"),
     "none": (),
 }
@@ -66,7 +72,7 @@ class ObjectSetConfig:
     # the ranges of its numbers, checked by siglona.config.from_dict with the key's full path
     RANGES = {"variants": ">= 1", "num_points": ">= 1", "vertical_prob": "[0, 1]"}
 
-    # named mix of entries (MIXES: paper, procedural, none); `names` are added to it
+    # named mix of entries (MIXES: paper, paper_half, procedural, none); `names` are added to it
     mix: str = "paper"
     # the user's entries: registry names, mesh files, folders, {path:, scale:, container:, name:}
     names: list = field(default_factory=list)
@@ -166,15 +172,15 @@ def _parse_one(item, where: str) -> list[ObjectEntry]:
         return _path_entries(item["path"], where, float(scale), container, None if label is None else str(label))
     if not isinstance(item, str) or not item:
         raise ValueError(f"{where}: an entry is a registry name, a path or a mapping, got {item!r}")
-    if item == O.SCANNED_GROUP:
-        return [ObjectEntry(n, name=n) for n in O.SCAN_FILES]
+    if item in O.SCAN_GROUPS:
+        return [ObjectEntry(n, name=n) for n in O.SCAN_GROUPS[item]]
     if item in O.object_names():
         return [ObjectEntry(item, name=item)]
     p = Path(item).expanduser()
     if p.exists() or p.suffix:
         return _path_entries(item, where)
     raise KeyError(f"{where}: {item!r} is neither a known object ({', '.join(O.object_names())}, "
-                   f"{O.SCANNED_GROUP}) nor a mesh file or folder")
+                   f"{', '.join(O.SCAN_GROUPS)}) nor a mesh file or folder")
 
 
 def parse_entries(items, where: str = "task.objects.names") -> list[list[ObjectEntry]]:
@@ -213,14 +219,14 @@ def _build(cfg: ObjectSetConfig) -> tuple[list[_Built], list[str]]:
     """Every object of ``cfg`` in bank order, and the group labels."""
     from . import objects as O
 
+    raw = list(MIXES[cfg.mix]) + list(cfg.names)
     groups = parse_entries(list(MIXES[cfg.mix]), "task.objects.mix") + parse_entries(cfg.names)
     rng = np.random.default_rng(cfg.seed)
     per_group: list[list[_Built]] = []
     labels = []
-    for gi, entries in enumerate(groups):
-        labels.append(entries[0].label if len(entries) == 1 else
-                      (O.SCANNED_GROUP if all(e.name in O.SCAN_FILES for e in entries) else
-                       str(Path(entries[0].path).parent)))
+    for gi, (item, entries) in enumerate(zip(raw, groups)):
+        labels.append(item if isinstance(item, str) and item in O.SCAN_GROUPS else
+                      entries[0].label if len(entries) == 1 else str(Path(entries[0].path).parent))
         built = []
         for e in entries:
             if e.procedural:

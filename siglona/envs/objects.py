@@ -69,6 +69,7 @@ __all__ = [
     "PAPER_TASKS",
     "SCANNED_OBJECTS",
     "SCANNED_GROUP",
+    "SCAN_GROUPS",
     "DIM_RANGES",
     "OBJECTS_ENV_VAR",
     "MIN_EXTENT",
@@ -119,6 +120,13 @@ PAPER_TASKS = {
 SCANNED_OBJECTS = {**{name: name for name in SCAN_FILES}, "apple": "plastic_apple", "sugar": "sugar_box"}
 #: The name that stands for all 26 items at once (each item once, aliases not repeated).
 SCANNED_GROUP = "scanned"
+#: A split of the 26 items into two halves of 13 for generalisation to unseen scans: each half
+#: holds bowls, cups, boxes, bottles and fruit; the training half holds table 1's four scans.
+SCANNED_TRAIN = ("plastic_apple", "sugar_box", "conditioner", "shampoo", "blue_cup", "bowl", "cleanser",
+                 "clear_box", "green_bowl", "lipton_tea", "plastic_banana", "plastic_orange", "suger_1")
+SCANNED_HELDOUT = tuple(n for n in SCAN_FILES if n not in SCANNED_TRAIN)
+#: Names that stand for several scanned items at once, as one draw group.
+SCAN_GROUPS = {SCANNED_GROUP: tuple(SCAN_FILES), "scanned_train": SCANNED_TRAIN, "scanned_heldout": SCANNED_HELDOUT}
 #: Longest side of a mesh after its scale (metres): outside this range a file is refused, most
 #: likely drawn in millimetres (or kilometres) rather than metres.
 MIN_EXTENT, MAX_EXTENT = 0.01, 3.0
