@@ -330,6 +330,29 @@ def test_short_episodes_inside_the_first_episode_length_not_counted():
     assert stats["success_rate"] == 1.0 and stats["episode_length_s"] == pytest.approx(5 * 0.02)
 
 
+@pytest.mark.parametrize("mode", ["sim50", "kf5hz"])
+def test_set_seed_repeats_every_draw_of_the_env_and_its_transforms(mode):
+    """env.set_seed(s) before each of two rollouts gives the same rollout at every key, the
+    perception noise, blind-spot drift and detection drops included, and the rollout of an env
+    built with seed s; without set_seed the second rollout's noise differs."""
+    env = _env(mode, ["seed=3"])
+    rolls = []
+    for _ in range(2):
+        env.set_seed(7)
+        torch.manual_seed(0)  # the rollout's random actions
+        rolls.append(env.rollout(15, break_when_any_done=False))
+    torch.manual_seed(0)
+    fresh = _env(mode, ["seed=7"]).rollout(15, break_when_any_done=False)
+    torch.manual_seed(0)
+    again = env.rollout(15, break_when_any_done=False)  # no set_seed: the generators go on
+    keys = [k for k in rolls[0].keys(True, True) if rolls[0][k].is_floating_point()]
+    assert ("next", "sigma_short") in keys
+    for k in keys:
+        assert torch.equal(rolls[0][k], rolls[1][k]), k
+        assert torch.equal(rolls[0][k], fresh[k]), k
+    assert not torch.equal(rolls[0]["next", "sigma_short"], again["next", "sigma_short"])
+
+
 def test_statistics_of_no_episode_are_left_out():
     """Before any counted episode ends, pop_stats gives no success rate, episode length or reward
     term (not 0); after one, the mean of exactly those episodes."""

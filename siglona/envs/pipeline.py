@@ -173,6 +173,9 @@ def make_siglona_env(cfg, device: str, controller=None, speed: SpeedPlan | None 
     base = LocoManipEnv(lcfg, seed=int(cfg.seed), controller=controller)
     ts = perception_transforms(pcfg, lcfg.robot.camera, base.dt, seed=int(cfg.seed), speed=speed)
     env = SyncFreeTransformedEnv(base, Compose(*ts))
+    # each seeded transform's seed relative to the env's, so that env.set_seed(s) gives the draws
+    # of an env built with seed s
+    env.transform_seed_offsets = [(t, t.seed - int(cfg.seed)) for t in ts if hasattr(t, "set_seed")]
     env.sync_free_reset = speed.sync_free_reset
     env.compile_reset_merge = speed.compile_reset  # the merge of a partial reset, compiled with the rest of it
     return env
@@ -180,7 +183,20 @@ def make_siglona_env(cfg, device: str, controller=None, speed: SpeedPlan | None 
 
 class SyncFreeTransformedEnv(SyncFreeReset, TransformedEnv):
     """A ``TransformedEnv`` whose partial resets read nothing on the host when ``sync_free_reset``
-    is set (see ``SyncFreeReset``). siglona's transforms reset only the worlds of the mask."""
+    is set (see ``SyncFreeReset``). siglona's transforms reset only the worlds of the mask.
+
+    ``set_seed`` seeds the transforms listed in ``transform_seed_offsets`` (``(transform,
+    offset)`` pairs) as well as the base env: TorchRL's ``TransformedEnv.set_seed`` seeds the base
+    env only, and siglona's transforms draw their noise from generators of their own."""
+
+    transform_seed_offsets: list = []
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False):
+        out = super().set_seed(seed, static_seed=static_seed)
+        if seed is not None:
+            for t, offset in self.transform_seed_offsets:
+                t.set_seed(int(seed) + offset)
+        return out
 
 
 def make_env(cfg, device: str, speed: SpeedPlan | None = None):

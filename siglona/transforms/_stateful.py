@@ -87,9 +87,12 @@ class PerceptionTransform(Transform):
         return self._generator
 
     def set_seed(self, seed: int) -> None:
-        """Re-seeds the transform's generator (takes effect at the next random draw)."""
+        """Re-seeds the transform's generator: the draws after this call are those of a new
+        transform built with ``seed``. An existing generator is re-seeded in place, so a CUDA
+        graph that registered it replays the new seed's draws."""
         self.seed = int(seed)
-        self._generator = None
+        if self._generator is not None:
+            self._generator.manual_seed(self.seed)
 
     def _state_matches(self, batch_shape, device) -> bool:
         return self._state_batch_shape == torch.Size(batch_shape) and self._state_device == torch.device(device)
