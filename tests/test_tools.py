@@ -4,6 +4,7 @@ kernels of benchmarks/perception_kernels.py at other thread counts."""
 import importlib.util
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,7 +94,9 @@ def test_failure_outcomes_on_constructed_ends():
     succ, fell, reached, err, want = zip(*cases)
     got = fm.classify(torch.tensor(succ), torch.tensor(fell), torch.tensor(reached), torch.tensor(err), fb)
     assert [fm.OUTCOMES[i] for i in got.tolist()] == list(want)
-    rec = {"outcome": got, "final_err": torch.tensor(err), "in_view": torch.tensor([10.0, 5, 0, 10, 10]),
+    signs = torch.tensor([[1.0, 1, 1, 1], [1, 1, 1, 1], [-1, 1, 1, 1], [1, -1, -1, 1], [1, 1, 1, -1]])
+    rec = {"outcome": got, "final_err": torch.tensor(err), "final_signed": torch.tensor(err) * signs,
+           "in_view": torch.tensor([10.0, 5, 0, 10, 10]),
            "steps": torch.full((5,), 10.0), "min_e_pos": torch.tensor([0.01, 0.2, 0.02, 0.3, 0.4])}
     summary = fm.summarize_outcomes(rec, torch.tensor([0, 0, 1, 1, 1]), ["a", "b"], (0.05, 0.03, 0.10, 0.15))
     assert summary["a"]["success"] == 50.0 and summary["a"]["fell"] == 50.0 and summary["a"]["in_view"] == 75.0
@@ -102,6 +105,13 @@ def test_failure_outcomes_on_constructed_ends():
     # timed-out trials of b: dx beyond 0.05 in two of three, dy beyond 0.03 in one, dpitch in one
     assert b["timed_out_beyond"] == pytest.approx({"dx": 200 / 3, "dy": 100 / 3, "dyaw": 100 / 3, "dpitch": 100 / 3})
     assert b["median_min_e_pos"] == pytest.approx(0.3)
+    # signed errors of b's timed-out trials, percentiles by linear interpolation (numpy's default)
+    signed = (np.array(err) * signs.numpy())[2:]
+    for j, e in enumerate(fm.ERRORS):
+        assert b["timed_out_signed"][e] == pytest.approx(list(np.percentile(signed[:, j], [10, 50, 90])))
+    assert summary["a"]["timed_out_signed"] == {e: [] for e in fm.ERRORS}  # no timed-out trial
+    table = fm.format_signed(summary)
+    assert "| b | 3 | -0.160 / +0.000 / +0.048 |" in table and "| a | 0 | - | - | - | - |" in table
 
 
 @pytest.mark.needs_go2

@@ -13,9 +13,10 @@ same overrides, e.g. ``device=cpu perception=kf5hz eval.objects=[apple,sugar]``)
 * ``far``: timed out beyond the failure bounds (a failure).
 
 For the timed-out trials it also counts which error was beyond its success bound at the end
-(|dx| >= 0.05, |dy| >= 0.03 m, |dyaw| >= 0.10, |dpitch| >= 0.15 rad by default; several may be),
-and for all trials the share of steps with the object in view and the closest weighted position
-error reached.
+(|dx| >= 0.05, |dy| >= 0.03 m, |dyaw| >= 0.10, |dpitch| >= 0.15 rad by default; several may be)
+and gives the percentiles of the signed errors (a bias to one side shows there), and for all
+trials the share of steps with the object in view and the closest weighted position error
+reached.
 """
 
 from __future__ import annotations
@@ -31,9 +32,15 @@ OUTCOMES = ("success", "fell", "reached", "near", "far")
 ERRORS = ("dx", "dy", "dyaw", "dpitch")
 
 
+def signed_components(err: dict) -> torch.Tensor:
+    """dx, dy, dyaw, dpitch as ``[N, 4]`` (the order of the success bounds), in the target frame:
+    x along the approach, y to its left, yaw counter-clockwise, pitch nose down."""
+    return torch.stack([err["dp"][:, 0], err["dp"][:, 1], err["dyaw"], err["dpitch"]], -1)
+
+
 def error_components(err: dict) -> torch.Tensor:
     """|dx|, |dy|, |dyaw|, |dpitch| as ``[N, 4]`` (the order of the success bounds)."""
-    return torch.stack([err["dp"][:, 0], err["dp"][:, 1], err["dyaw"], err["dpitch"]], -1).abs()
+    return signed_components(err).abs()
 
 
 def classify(success, fell, reached, final_err, failure_bounds) -> torch.Tensor:
@@ -76,7 +83,8 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
     n, dev = objects_per_world.shape[0], base.device
     finished = torch.zeros(n, dtype=torch.bool, device=dev)
     rec = {"outcome": torch.zeros(n, dtype=torch.long, device=dev),
-           "final_err": torch.zeros(n, 4, device=dev), "in_view": torch.zeros(n, device=dev),
+           "final_err": torch.zeros(n, 4, device=dev), "final_signed": torch.zeros(n, 4, device=dev),
+           "in_view": torch.zeros(n, device=dev),
            "steps": torch.zeros(n, device=dev), "min_e_pos": torch.full((n,), float("inf"), device=dev)}
     reached = torch.zeros(n, dtype=torch.bool, device=dev)
     geom = base.cfg.geometry
@@ -96,7 +104,9 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
             outcome = classify(step["next", "success"].reshape(n), step["next", "terminated"].reshape(n),
                                reached, error_components(state["err"]), geom.failure_bounds)
             rec["outcome"] = torch.where(done, outcome, rec["outcome"])
-            rec["final_err"] = torch.where(done[:, None], error_components(state["err"]), rec["final_err"])
+            signed = signed_components(state["err"])
+            rec["final_err"] = torch.where(done[:, None], signed.abs(), rec["final_err"])
+            rec["final_signed"] = torch.where(done[:, None], signed, rec["final_signed"])
             finished |= done
             if bool(finished.all()):
                 break
@@ -108,7 +118,8 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
 
 def summarize_outcomes(rec: dict, objects_per_world: torch.Tensor, names, success_bounds) -> dict:
     """Per object: % of trials per outcome, % of the timed-out ones per error beyond its success
-    bound, mean share of steps in view, median closest e_pos."""
+    bound and the 10th / 50th / 90th percentiles of their signed final errors, mean share of
+    steps in view, median closest e_pos."""
     sb = torch.as_tensor(success_bounds, dtype=rec["final_err"].dtype)
     out = {}
     for i, name in enumerate(names):
@@ -121,10 +132,32 @@ def summarize_outcomes(rec: dict, objects_per_world: torch.Tensor, names, succes
             **{k: 100.0 * float((o == j).float().mean()) for j, k in enumerate(OUTCOMES)},
             "timed_out_beyond": {e: (100.0 * float(beyond[:, j].float().mean()) if len(beyond) else 0.0)
                                  for j, e in enumerate(ERRORS)},
+            "timed_out_signed": _percentiles(rec["final_signed"].cpu()[m][timed]),
             "in_view": 100.0 * float((rec["in_view"].cpu()[m] / rec["steps"].cpu()[m].clamp_min(1)).mean()),
             "median_min_e_pos": float(rec["min_e_pos"].cpu()[m].median()),
         }
     return out
+
+
+def _percentiles(x: torch.Tensor) -> dict:
+    """10th, 50th and 90th percentile of each signed error over the trials ``x`` [n, 4] (empty
+    lists for no trial)."""
+    if len(x) == 0:
+        return {e: [] for e in ERRORS}
+    q = torch.quantile(x.double(), torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64), dim=0)  # [3, 4]
+    return {e: [float(v) for v in q[:, j]] for j, e in enumerate(ERRORS)}
+
+
+def format_signed(summary: dict) -> str:
+    """The signed final errors of the timed-out trials: 10th / 50th / 90th percentile per error."""
+    lines = ["| object | timed out | " + " | ".join(f"{e} (p10 / p50 / p90)" for e in ERRORS) + " |",
+             "|" + "---|" * (len(ERRORS) + 2)]
+    for name, r in summary.items():
+        sig = r["timed_out_signed"]
+        cells = [" / ".join(f"{v:+.3f}" for v in sig[e]) if sig[e] else "-" for e in ERRORS]
+        timed = round(r["trials"] * (r["reached"] + r["near"] + r["far"]) / 100.0)
+        lines.append(f"| {name} | {timed} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def format_outcomes(summary: dict) -> str:
@@ -172,6 +205,9 @@ def main(argv=None) -> int:
     print(f"\noutcomes of {ecfg.trials} trials per object (% of trials), {ckpt}, perception="
           f"{cfg.perception.mode}, device {device}\n")
     print(format_outcomes(summary))
+    print("\nsigned final errors of the timed-out trials (m, rad; target frame: x along the approach, "
+          "y left, yaw counter-clockwise, pitch nose down)\n")
+    print(format_signed(summary))
     if args.json:
         Path(args.json).write_text(json.dumps({"checkpoint": str(ckpt), "perception": cfg.perception.mode,
                                                "trials": ecfg.trials, "objects": summary}, indent=2))
