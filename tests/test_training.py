@@ -202,6 +202,10 @@ def test_train_py_runs_with_the_default_device_and_speed_on_a_cpu(tmp_path):
     assert proc.stdout.count("siglona: device=auto -> cpu") == 1, proc.stdout[-2000:]
     assert "siglona: device cpu, speed=auto: everything eager" in proc.stdout, proc.stdout[-2000:]
     assert proc.stderr.count("speed=auto on cpu") == 1, proc.stderr[-2000:]
+    # start-up said as it goes: the env's build, then the first iteration's line (nothing compiles here)
+    assert "siglona: env of 16 worlds built in" in proc.stdout and "compiles and captures" not in proc.stdout
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("[it ")]
+    assert [ln.split("|")[0] for ln in lines] == ["[it 1/2 ", "[it 2/2 "], proc.stdout[-2000:]
     (run,) = (tmp_path / "outputs").glob("*/*_siglona")
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 2 and state["frames"] == 2 * 16 * 8

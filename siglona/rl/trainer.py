@@ -177,6 +177,12 @@ class Trainer:
 
             bar = tqdm(total=cfg.max_iterations, initial=self.iteration, unit="it", dynamic_ncols=True)
         metrics = open(self.run_dir / "metrics.jsonl", "a")
+        sp = self.speed
+        if self.progress and any((sp.compile_task, sp.compile_reset, sp.compile_controller, sp.compile_perception,
+                                  sp.compile_loss, sp.compile_policy, sp.cudagraph_rollout, sp.cudagraph_update)):
+            print("siglona: the first iteration compiles and captures the CUDA graphs (minutes on a fresh "
+                  "machine; torch's and Warp's caches make later runs start sooner)", flush=True)
+        first = self.iteration + 1  # this process's first iteration: its line tells the start-up time
         previous = self._catch_signals()
         start = t_last = time.perf_counter()
         sync = torch.device(self.device).type == "cuda" and (self.speed.cudagraph_rollout or self.speed.cudagraph_update)
@@ -204,7 +210,7 @@ class Trainer:
                     metrics.flush()
                     if bar is not None:
                         bar.set_postfix(r=f"{logs['reward_step_mean']:.3f}", fps=f"{logs['fps']:.0f}")
-                    elif self.progress and (self.iteration % cfg.print_every == 0 or last):
+                    elif self.progress and (self.iteration % cfg.print_every == 0 or last or self.iteration == first):
                         print(self._summary(logs), flush=True)
                 t_last = now
                 if bar is not None:
@@ -389,7 +395,11 @@ def train(cfg, run_dir: str | Path):
         cfg = OmegaConf.merge(cfg, {"seed": seed})
     if rank == 0:
         print(f"siglona: device {device}, speed={cfg.get('speed', 'auto')}: {speed.summary()}", flush=True)
+    built = time.perf_counter()
     env = make_env(cfg, device, speed=speed)
+    if rank == 0:
+        print(f"siglona: env of {int(cfg.env.num_envs)} worlds built in {time.perf_counter() - built:.0f} s",
+              flush=True)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in getattr(parts, "primers", []) or []:
         env.append_transform(t)
