@@ -147,6 +147,13 @@ class BatchedEnv(SyncFreeReset, EnvBase):
         self.gen.manual_seed(int(seed) if seed is not None else 0)
         return seed
 
+    def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor:
+        """The worlds to reset (bool [num_envs]): TorchRL's ``"_reset"`` entry, else every world."""
+        n = int(self.batch_size[0])
+        if tensordict is not None and "_reset" in tensordict.keys():
+            return tensordict.get("_reset").reshape(n)
+        return torch.ones(n, dtype=torch.bool, device=self.device)
+
     def _make_done_spec(self, n: int) -> Composite:
         flag = lambda: Categorical(2, (n, 1), dtype=torch.bool, device=self.device)  # noqa: E731
         return Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,), device=self.device)

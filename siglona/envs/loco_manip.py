@@ -524,10 +524,7 @@ class LocoManipEnv(BatchedEnv):
     # -- reset / step --------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         n, dev = self.cfg.num_envs, self.device
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(n)
-        else:
-            mask = torch.ones(n, dtype=torch.bool, device=dev)
+        mask = self._reset_mask(tensordict)
         xy, yaw = self._reset_task(mask, self._reset_draws(), self.fixed_objects)
         self.base.reset(mask, self.gen, xy, yaw)
         self._randomize_camera(mask)

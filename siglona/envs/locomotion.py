@@ -265,10 +265,7 @@ class LocomotionEnv(BatchedEnv):
     # -- reset / step --------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         n, dev = self.cfg.num_envs, self.device
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(n)
-        else:
-            mask = torch.ones(n, dtype=torch.bool, device=dev)
+        mask = self._reset_mask(tensordict)
         self.robot.reset(mask, self.gen)
         self._resample_commands(mask)
         m1 = mask.unsqueeze(-1)
