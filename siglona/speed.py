@@ -73,6 +73,12 @@ class SpeedPlan:
     def replace(self, **changes) -> SpeedPlan:
         return dataclasses.replace(self, **changes)
 
+    @property
+    def warms_up(self) -> bool:
+        """Whether a first call compiles (``compile_*``) or captures a CUDA graph (``cudagraph_*``)."""
+        return any(getattr(self, f.name) for f in dataclasses.fields(self)
+                   if f.name.startswith(("compile_", "cudagraph_")))
+
     def summary(self) -> str:
         """The parts that are on, in one line."""
         on = [f.name for f in dataclasses.fields(self) if getattr(self, f.name)]

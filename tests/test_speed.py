@@ -107,3 +107,16 @@ def test_a_plan_refuses_parts_without_what_they_need():
         FULL.bf16 = False
     assert EAGER.summary() == "everything eager"
     assert EAGER.replace(sync_free_reset=True, bf16=True).summary() == "sync_free_reset, bf16"
+
+
+def test_warms_up_only_where_something_compiles_or_captures():
+    """A plan warms up (its first iteration compiles or captures) exactly when a compile_* or
+    cudagraph_* part is on; the Warp kernels, the masked reset and bf16 alone do not."""
+    assert FULL.warms_up and not EAGER.warms_up
+    assert not SpeedPlan(sync_free_reset=True, masked_reset=True, warp_perception=True, bf16=True,
+                         physics_graph=True).warms_up
+    for f in dataclasses.fields(SpeedPlan):
+        if f.name.startswith("compile_"):
+            assert SpeedPlan(**{f.name: True}).warms_up, f.name
+    assert SpeedPlan(sync_free_reset=True, cudagraph_rollout=True).warms_up
+    assert SpeedPlan(compile_loss=True, cudagraph_update=True).warms_up

@@ -105,6 +105,7 @@ def test_failure_outcomes_on_constructed_ends():
     # timed-out trials of b: dx beyond 0.05 in two of three, dy beyond 0.03 in one, dpitch in one
     assert b["timed_out_beyond"] == pytest.approx({"dx": 200 / 3, "dy": 100 / 3, "dyaw": 100 / 3, "dpitch": 100 / 3})
     assert b["median_min_e_pos"] == pytest.approx(0.3)
+    assert (summary["a"]["timed_out"], b["timed_out"]) == (0, 3)
     # signed errors of b's timed-out trials, percentiles by linear interpolation (numpy's default)
     signed = (np.array(err) * signs.numpy())[2:]
     for j, e in enumerate(fm.ERRORS):

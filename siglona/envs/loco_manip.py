@@ -268,10 +268,10 @@ class LocoManipEnv(BatchedEnv):
         self.last_action = z(n, 4)
         self.hold = z(n, dtype=torch.long)
         self.step_count = z(n, dtype=torch.long)
-        # Per-world step limit of the current episode and whether the episode counts (see
-        # LocoManipConfig.stagger_start).
+        # Per-world step limit of the current episode, and whether the world's first (staggered)
+        # episode is over, after which every episode runs the full limit (LocoManipConfig.stagger_start).
         self.ep_limit = torch.full((n,), self.max_steps, dtype=torch.long, device=dev)
-        self.counted = torch.ones(n, dtype=torch.bool, device=dev)
+        self.past_first = torch.ones(n, dtype=torch.bool, device=dev)
         self.init_state = z(n, INIT_STATE_DIM)
         self.init_mode = z(n, dtype=torch.long)
         self.ep_terms = z(n, len(self.term_names))
@@ -279,12 +279,13 @@ class LocoManipEnv(BatchedEnv):
         self._stats = self._zero_stats()
         self._make_specs()
         self.set_seed(seed)
-        # env steps since the env was built, and the first step whose episode ends count
+        # env steps since the env was built: an episode counts in the statistics and the curriculum
+        # only if it ends after step count_after
         self.steps_taken = torch.zeros((), dtype=torch.long, device=dev)
         self.count_after = 0
         if cfg.stagger_start:
             self.ep_limit = torch.randint(1, self.max_steps + 1, (n,), device=dev, generator=self.gen)
-            self.counted.fill_(False)
+            self.past_first.fill_(False)
             self.count_after = self.max_steps
 
     # -- specs ---------------------------------------------------------------------------------
@@ -391,7 +392,7 @@ class LocoManipEnv(BatchedEnv):
         self.ep_terms.masked_fill_(m1, 0.0)
         self.hold.masked_fill_(mask, 0)
         self.step_count.masked_fill_(mask, 0)
-        self.ep_limit.masked_fill_(mask & self.counted, self.max_steps)
+        self.ep_limit.masked_fill_(mask & self.past_first, self.max_steps)
         return xy, yaw
 
     _reset_task = _reset_task_eager
@@ -575,10 +576,11 @@ class LocoManipEnv(BatchedEnv):
         self.last_action.copy_(action)
         done = terminated | truncated
         failed = fell | (truncated & ~succeeded & is_failure(s["err"], self.cfg.geometry))  # judged at timeout
-        counted = done & self.counted & (self.steps_taken > self.count_after)
+        # the staggered first episodes all end by step max_steps = count_after
+        counted = done & (self.steps_taken > self.count_after)
         self.asc.record(counted, succeeded, failed, self.init_state)
         self._record(counted, succeeded, failed)
-        self.counted |= done
+        self.past_first |= done
         obs = self._observe(s, noise)
         return {
             **obs, "reward": terms.sum(-1, keepdim=True), "success": succeeded.unsqueeze(-1),

@@ -175,7 +175,7 @@ def make_siglona_env(cfg, device: str, controller=None, speed: SpeedPlan | None 
     env = SyncFreeTransformedEnv(base, Compose(*ts))
     # each seeded transform's seed relative to the env's, so that env.set_seed(s) gives the draws
     # of an env built with seed s
-    env.transform_seed_offsets = [(t, t.seed - int(cfg.seed)) for t in ts if hasattr(t, "set_seed")]
+    env.transform_seed_offsets = tuple((t, t.seed - int(cfg.seed)) for t in ts if hasattr(t, "set_seed"))
     env.sync_free_reset = speed.sync_free_reset
     env.compile_reset_merge = speed.compile_reset  # the merge of a partial reset, compiled with the rest of it
     return env
@@ -189,7 +189,7 @@ class SyncFreeTransformedEnv(SyncFreeReset, TransformedEnv):
     offset)`` pairs) as well as the base env: TorchRL's ``TransformedEnv.set_seed`` seeds the base
     env only, and siglona's transforms draw their noise from generators of their own."""
 
-    transform_seed_offsets: list = []
+    transform_seed_offsets: tuple = ()
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False):
         out = super().set_seed(seed, static_seed=static_seed)

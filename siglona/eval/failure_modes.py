@@ -129,6 +129,7 @@ def summarize_outcomes(rec: dict, objects_per_world: torch.Tensor, names, succes
         beyond = rec["final_err"].cpu()[m][timed] >= sb
         out[name] = {
             "trials": int(m.sum()),
+            "timed_out": int(timed.sum()),
             **{k: 100.0 * float((o == j).float().mean()) for j, k in enumerate(OUTCOMES)},
             "timed_out_beyond": {e: (100.0 * float(beyond[:, j].float().mean()) if len(beyond) else 0.0)
                                  for j, e in enumerate(ERRORS)},
@@ -155,8 +156,7 @@ def format_signed(summary: dict) -> str:
     for name, r in summary.items():
         sig = r["timed_out_signed"]
         cells = [" / ".join(f"{v:+.3f}" for v in sig[e]) if sig[e] else "-" for e in ERRORS]
-        timed = round(r["trials"] * (r["reached"] + r["near"] + r["far"]) / 100.0)
-        lines.append(f"| {name} | {timed} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {r['timed_out']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

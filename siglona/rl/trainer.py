@@ -177,9 +177,7 @@ class Trainer:
 
             bar = tqdm(total=cfg.max_iterations, initial=self.iteration, unit="it", dynamic_ncols=True)
         metrics = open(self.run_dir / "metrics.jsonl", "a")
-        sp = self.speed
-        if self.progress and any((sp.compile_task, sp.compile_reset, sp.compile_controller, sp.compile_perception,
-                                  sp.compile_loss, sp.compile_policy, sp.cudagraph_rollout, sp.cudagraph_update)):
+        if self.progress and self.speed.warms_up:
             print("siglona: the first iteration compiles and captures the CUDA graphs (minutes on a fresh "
                   "machine; torch's and Warp's caches make later runs start sooner)", flush=True)
         first = self.iteration + 1  # this process's first iteration: its line tells the start-up time
