@@ -133,7 +133,7 @@ def main(argv=None):
             reset = count(partial_reset)
             batch = env.rollout(pc.steps_per_env, parts.actor, break_when_any_done=False, auto_reset=True)
             ppo._advantages(batch)  # GAE, as the update runs it
-        mb = batch.reshape(-1)[: max(1, batch.numel() // pc.num_minibatches)]
+        mb = batch.reshape(-1)[: ppo.minibatch]  # one minibatch of the configured size
 
         def minibatch():
             out = ppo._loss_fn(mb)  # the loss, compiled where the plan compiles it

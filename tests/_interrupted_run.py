@@ -28,7 +28,7 @@ def main(run_dir: str, max_iterations: int, resume: str | None = None) -> None:
     torch.manual_seed(0)
     env = PointMass(n=8)
     parts = build_policy(POLICY, env.action_spec, observation_spec=env.observation_spec)
-    cfg = PPOConfig(steps_per_env=4, num_minibatches=1, epochs=1, max_iterations=max_iterations, save_every=1000)
+    cfg = PPOConfig(steps_per_env=4, minibatch_size=32, epochs=1, max_iterations=max_iterations, save_every=1000)
     trainer = Trainer(env, parts, cfg, run_dir=run_dir, progress=False)
     if resume:
         trainer.load_state_dict(load_checkpoint(resume))

@@ -39,7 +39,7 @@ def _ppo(env_n: int, shift: float = 0.0):
     with torch.no_grad():  # another initialisation than the other ranks'
         for p in parts.actor.parameters():
             p.add_(shift)
-    cfg = PPOConfig(steps_per_env=6, num_minibatches=1, epochs=1, normalize_advantage=False, lr=1e-2,
+    cfg = PPOConfig(steps_per_env=6, minibatch_size=96, epochs=1, normalize_advantage=False, lr=1e-2,
                     max_grad_norm=0.5)
     return PPO(parts, cfg, env_n, "cpu"), parts
 

@@ -149,7 +149,7 @@ def test_collector_batch_of_the_sync_free_env_reads_nothing(experiment):
     from siglona.rl.trainer import Trainer
 
     cfg = _cfg([f"+experiment={experiment}", "task.base=ideal", "task.episode_s=0.1",
-                "algo.steps_per_env=4", "algo.epochs=1", "algo.num_minibatches=2"])
+                "algo.steps_per_env=4", "algo.epochs=1", "algo.minibatch_size=32"])
     env = make_siglona_env(cfg, "cpu", speed=SYNC_FREE)
     parts = build_policy(to_container(cfg.policy), env.action_spec, observation_spec=env.observation_spec)
     for t in parts.primers:

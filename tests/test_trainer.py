@@ -62,7 +62,7 @@ def _point_mass_trainer(run_dir, **algo):
     policy = {"encoder": "flat", "distribution": "normal", "actor_hidden": [8], "critic_hidden": [8],
               "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
-    return Trainer(env, parts, PPOConfig(steps_per_env=2, num_minibatches=1, epochs=1, save_every=1000, **algo),
+    return Trainer(env, parts, PPOConfig(steps_per_env=2, minibatch_size=8, epochs=1, save_every=1000, **algo),
                    run_dir=run_dir, progress=False)
 
 

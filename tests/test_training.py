@@ -67,7 +67,7 @@ def test_trainer_improves_a_point_mass_policy_and_resumes_its_count(tmp_path):
     policy = {"encoder": "flat", "distribution": "normal", "init_std": 1.0, "actor_hidden": [64, 64],
               "critic_hidden": [64, 64], "obs_keys": {"flat": ["policy_obs"], "critic": ["critic_obs"]}}
     parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
-    cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
+    cfg = PPOConfig(steps_per_env=20, minibatch_size=320, epochs=5, lr=3e-3, entropy_coeff=0.0,
                     max_iterations=25, save_every=1000, keep_every=10)
     rewards = []
     trainer = Trainer(env, parts, cfg, run_dir=tmp_path, progress=False)
@@ -107,7 +107,7 @@ def test_bf16_update_learns_the_point_mass_as_float32_does(tmp_path):
         torch.manual_seed(0)
         env = PointMass()
         parts = build_policy(policy, env.action_spec, observation_spec=env.observation_spec)
-        cfg = PPOConfig(steps_per_env=20, num_minibatches=4, epochs=5, lr=3e-3, entropy_coeff=0.0,
+        cfg = PPOConfig(steps_per_env=20, minibatch_size=320, epochs=5, lr=3e-3, entropy_coeff=0.0,
                         max_iterations=25, save_every=1000)
         rewards = []
         trainer = Trainer(env, parts, cfg, speed=EAGER.replace(bf16=bf16), run_dir=tmp_path / str(bf16),
@@ -374,7 +374,7 @@ def _eager_and_compiled_ppo():
     parts_b.critic.load_state_dict(parts_a.critic.state_dict())
     with torch.no_grad():
         batch = env.rollout(8, parts_a.actor, break_when_any_done=False, auto_reset=True)
-    base = PPOConfig(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, normalize_advantage=True, entropy_coeff=0.0)
+    base = PPOConfig(steps_per_env=8, minibatch_size=128, epochs=2, lr=1e-2, normalize_advantage=True, entropy_coeff=0.0)
     eager = PPO(parts_a, base, 32, "cpu", speed=EAGER)
     comp = PPO(parts_b, base, 32, "cpu", speed=EAGER.replace(compile_loss=True))
     return eager, comp, batch
@@ -592,7 +592,7 @@ def test_replay_buffer_keeps_only_what_the_loss_reads(encoder):
     env = _env_for(parts_a, 8)
     with torch.no_grad():
         batch = env.rollout(8, parts_a.rollout_policy, break_when_any_done=False)
-    base = dict(steps_per_env=8, num_minibatches=2, epochs=2, lr=1e-2, entropy_coeff=0.0)
+    base = dict(steps_per_env=8, minibatch_size=32, epochs=2, lr=1e-2, entropy_coeff=0.0)
     lean = PPO(parts_a, PPOConfig(**base), 8, "cpu")
     full = PPO(parts_b, PPOConfig(**base), 8, "cpu")
     everything = list(batch.keys(True, True)) + ["advantage", "value_target", "state_value"]
@@ -612,6 +612,34 @@ def test_replay_buffer_keeps_only_what_the_loss_reads(encoder):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
 
 
+@pytest.mark.parametrize("encoder", ["flat", "gru"])
+def test_minibatch_size_sets_the_gradient_steps_of_an_update(encoder):
+    """algo.minibatch_size counts samples per gradient step: a batch of 16 worlds x 8 steps = 128
+    samples takes 128 / 32 = 4 steps an epoch of 32 samples each (a recurrent policy: 4 minibatches
+    of 32 / 8 = 4 whole sequences), a batch below the size is one minibatch, and a size that does
+    not split the batch is one error that names the key and the nearest size that does."""
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    extra = {"gru": {"hidden_size": 16}} if encoder == "gru" else {}
+    parts = _policy(encoder, n=16, **extra)
+    env = _env_for(parts, 16)
+    with torch.no_grad():
+        batch = env.rollout(8, parts.rollout_policy, break_when_any_done=False)
+    for size, steps, shape in ((32, 4, [4, 8] if encoder == "gru" else [32]),
+                               (8192, 1, [16, 8] if encoder == "gru" else [128])):
+        ppo = PPO(parts, PPOConfig(steps_per_env=8, minibatch_size=size, epochs=2), 16, "cpu")
+        seen, step = [], ppo._sgd_step
+        ppo._sgd_step = lambda mb, sums: (seen.append(list(mb.shape)), step(mb, sums))
+        ppo.update(batch.clone())
+        assert seen == [shape] * (2 * steps), (size, seen)
+    with pytest.raises(ValueError, match=r"algo\.minibatch_size=48 .*algo\.minibatch_size=32"):
+        PPO(parts, PPOConfig(steps_per_env=8, minibatch_size=48), 16, "cpu")
+    if encoder == "gru":
+        with pytest.raises(ValueError, match=r"algo\.minibatch_size=12 .*multiple of algo\.steps_per_env"):
+            PPO(parts, PPOConfig(steps_per_env=8, minibatch_size=12), 16, "cpu")
+
+
 def test_dropout_only_in_the_update(tmp_path):
     """The TCN's dropout (table 6: 0.1) is off while collecting and in GAE, on in the minibatch
     updates: PPO switches the networks themselves (torchrl's loss module does not own them as
@@ -626,7 +654,7 @@ def test_dropout_only_in_the_update(tmp_path):
         assert drop and drop[0].p > 0
         drop[0].register_forward_hook(lambda m, i, o: calls.append((torch.is_grad_enabled(), m.training)))
     env = _env_for(parts, 8)
-    Trainer(env, parts, PPOConfig(steps_per_env=4, num_minibatches=2, epochs=1, max_iterations=1),
+    Trainer(env, parts, PPOConfig(steps_per_env=4, minibatch_size=16, epochs=1, max_iterations=1),
             run_dir=tmp_path, progress=False).train()
     no_grad = [training for grad, training in calls if not grad]
     with_grad = [training for grad, training in calls if grad]

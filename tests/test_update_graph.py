@@ -18,7 +18,7 @@ from siglona.speed import EAGER
 from _dummy_env import requires_cuda
 from test_training import FLAT_POLICY, PointMass
 
-BASE = dict(steps_per_env=8, num_minibatches=2, epochs=3, lr=1e-2, entropy_coeff=0.0, desired_kl=1e-3,
+BASE = dict(steps_per_env=8, epochs=3, lr=1e-2, entropy_coeff=0.0, desired_kl=1e-3,
             lr_min=2e-3, lr_max=2e-2)
 
 # the update parts of the plan: the loss compiled (the graph needs it) and the update one graph
@@ -48,9 +48,9 @@ def _twins(monkeypatch, env, bf16=False, **extra):
     parts_b.actor.load_state_dict(parts_a.actor.state_dict())
     parts_b.critic.load_state_dict(parts_a.critic.state_dict())
     n = int(env.batch_size[0])
-    a = PPO(parts_a, PPOConfig(**BASE, **extra), n, "cpu", speed=EAGER.replace(bf16=bf16))
+    a = PPO(parts_a, PPOConfig(**BASE, minibatch_size=4 * n, **extra), n, "cpu", speed=EAGER.replace(bf16=bf16))
     _allow_on_the_cpu(monkeypatch)
-    b = PPO(parts_b, PPOConfig(**BASE, **extra), n, "cpu", speed=GRAPHED.replace(bf16=bf16))
+    b = PPO(parts_b, PPOConfig(**BASE, minibatch_size=4 * n, **extra), n, "cpu", speed=GRAPHED.replace(bf16=bf16))
     return a, _eager_loss(b)
 
 
@@ -261,7 +261,8 @@ def test_update_replays_equal_the_eager_steps(bf16):  # pragma: no cover - CUDA 
         parts.actor.load_state_dict(rollout.actor.state_dict())
         parts.critic.load_state_dict(rollout.critic.state_dict())
         parts.actor.to("cuda"), parts.critic.to("cuda")
-        ppos.append(PPO(parts, PPOConfig(**BASE, kl_adaptive=True), 64, "cuda", speed=GRAPHED.replace(bf16=bf16)))
+        cfg = PPOConfig(**BASE, minibatch_size=256, kl_adaptive=True)
+        ppos.append(PPO(parts, cfg, 64, "cuda", speed=GRAPHED.replace(bf16=bf16)))
     eager, graphed = ppos
     eager.update_graph.graph_enabled = False
     for it in range(5):
@@ -290,7 +291,7 @@ def test_trainer_runs_the_graphs_steps_and_logs_the_device_rate(monkeypatch, tmp
     torch.manual_seed(0)
     parts = build_policy(FLAT_POLICY, env.action_spec, observation_spec=env.observation_spec)
     _allow_on_the_cpu(monkeypatch)
-    trainer = Trainer(env, parts, PPOConfig(**BASE, kl_adaptive=True, max_iterations=3), speed=GRAPHED,
+    trainer = Trainer(env, parts, PPOConfig(**BASE, minibatch_size=64, kl_adaptive=True, max_iterations=3), speed=GRAPHED,
                       run_dir=tmp_path, progress=False)
     b = _eager_loss(trainer.algo)
     ran = []

@@ -1,6 +1,6 @@
-# PPO, paper table 6: 4096 envs x 8 steps = 32768 per batch, 4 minibatches of 8192, 5 epochs.
+# PPO, paper table 6: 4096 envs x 8 steps = 32768 per batch, minibatches of 8192, 5 epochs.
 steps_per_env: 8
-num_minibatches: 4
+minibatch_size: 8192    # samples per gradient step (all GPUs): 4 a batch at 4096 envs, 16 at 16384
 epochs: 5
 lr: 3.0e-4
 gamma: 0.99

@@ -3,6 +3,7 @@ defaults:
   - ppo
   - _self_
 steps_per_env: 24
+minibatch_size: 24576   # 4 minibatches of 4096 envs x 24 steps (rsl_rl's)
 lr: 1.0e-3
 kl_adaptive: true
 entropy_coeff: 0.005

@@ -28,7 +28,10 @@ from siglona.speed import EAGER, SpeedPlan
 @dataclass
 class PPOConfig:
     steps_per_env: int = 8
-    num_minibatches: int = 4
+    # samples per gradient step, over all processes (paper table 6: 8192, a quarter of 4096 envs x
+    # 8 steps): the gradient steps per sample stay the paper's at any env.num_envs; a smaller
+    # batch is one minibatch
+    minibatch_size: int = 8192
     epochs: int = 5
     lr: float = 3.0e-4
     gamma: float = 0.99
@@ -55,7 +58,7 @@ class PPOConfig:
     print_every: int = 10  # a one-line summary on stdout every print_every iterations when no progress bar is shown
 
     def __post_init__(self):
-        for name in ("steps_per_env", "num_minibatches", "epochs", "max_iterations", "save_every",
+        for name in ("steps_per_env", "minibatch_size", "epochs", "max_iterations", "save_every",
                      "log_every", "print_every"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -168,10 +171,7 @@ class PPO:
         self._amp = speed.bf16
         self._compiled_ok = False  # set once the first compiled minibatch ran
         # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
-        if self.recurrent:
-            size, self.minibatch = self.num_envs, max(1, self.num_envs // cfg.num_minibatches)
-        else:
-            size, self.minibatch = self.frames_per_batch, max(1, self.frames_per_batch // cfg.num_minibatches)
+        size, self.minibatch = self._minibatch_shape(cfg)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(size, device=self.device),
             sampler=SamplerWithoutReplacement(drop_last=True),
@@ -186,6 +186,32 @@ class PPO:
             # Same initial weights everywhere: rank 0's.
             for t in list(self.loss.parameters()) + [b for b in self.loss.buffers()]:
                 dist.broadcast(t.data, src=0)
+
+    def _minibatch_shape(self, cfg: PPOConfig) -> tuple[int, int]:
+        """(rows of one batch, rows of one minibatch) on this process: samples, or whole env
+        sequences of ``steps_per_env`` samples for a recurrent policy. ``minibatch_size`` counts
+        the samples of one gradient step over all processes, each process taking an equal share;
+        a batch smaller than its share is one minibatch. A share that does not split the batch
+        evenly is an error: the sampler would drop the rest of the batch in every epoch."""
+        mb, world, steps = cfg.minibatch_size, self.world_size, cfg.steps_per_env
+        where = (f"algo.minibatch_size={mb} over {world} process(es), each with a batch of env.num_envs x "
+                 f"algo.steps_per_env = {self.num_envs} x {steps} = {self.frames_per_batch} samples")
+        unit = steps if self.recurrent else 1
+        size = self.frames_per_batch // unit
+        if mb >= world * self.frames_per_batch:
+            return size, size
+        if mb % world:
+            raise ValueError(f"{where}: it must be a multiple of the number of processes")
+        share = mb // world
+        if share % unit:
+            raise ValueError(f"{where}: a recurrent policy trains on whole env sequences, so each "
+                             f"process's share ({share}) must be a multiple of algo.steps_per_env")
+        rows = share // unit
+        if size % rows:
+            fit = next(r for r in range(rows, 0, -1) if size % r == 0) * unit * world
+            raise ValueError(f"{where}: each process's share ({share} samples) must divide its batch; "
+                             f"the nearest smaller size that does is algo.minibatch_size={fit}")
+        return size, rows
 
     def _check_speed(self, speed: SpeedPlan, cuda: bool) -> None:
         """The errors of the plan's update parts for this policy and device (resolve_speed gives
