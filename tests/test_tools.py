@@ -113,6 +113,21 @@ def test_failure_outcomes_on_constructed_ends():
     assert summary["a"]["timed_out_signed"] == {e: [] for e in fm.ERRORS}  # no timed-out trial
     table = fm.format_signed(summary)
     assert "| b | 3 | -0.160 / +0.000 / +0.048 |" in table and "| a | 0 | - | - | - | - |" in table
+    # by start distance, against NumPy's binning: outcomes success, fell, reached, near, far
+    rec.update(start_dist=torch.tensor([0.5, 1.2, 1.4, 2.7, 3.0]), first_in=torch.tensor([100.0, 0, 260, 255, 10]),
+               last_entry=251)
+    rows = fm.timing_by_distance(rec, edges=(1.0, 2.0))
+    bins = np.digitize(rec["start_dist"].numpy(), [1.0, 2.0])
+    out, first = rec["outcome"].numpy(), rec["first_in"].numpy()
+    for i, row in enumerate(rows):
+        m = bins == i
+        assert row["trials"] == m.sum()
+        assert row["success"] == pytest.approx(100 * (out[m] == 0).mean())
+        assert row["reached"] == pytest.approx(100 * (out[m] == 2).mean())
+        assert row["late"] == pytest.approx(100 * ((out[m] != 0) & (first[m] > 251)).mean())
+        assert row["median_first_entry"] == pytest.approx(np.median(first[m][first[m] > 0]))
+    assert [r["trials"] for r in rows] == [1, 2, 2] and rows[1]["late"] == 50.0 and rows[2]["late"] == 50.0
+    assert "| >= 2.0 | 2 | 0 | 0 | 50 | 132 |" in fm.format_timing(rows, 251)
 
 
 @pytest.mark.needs_go2
@@ -139,3 +154,8 @@ def test_failure_outcomes_agree_with_table1_trials():
     assert torch.equal(rec["outcome"] == 0, success)
     assert success.any()  # the shipped policy succeeds in most of these
     assert (rec["steps"] > 0).all() and (rec["in_view"] <= rec["steps"]).all()
+    # every success entered the bounds at least a hold before its end; start distances 0.5-3.2 m
+    # (objects 1-3 m ahead, +-1 m aside, the gripper 0.41 m ahead of the base)
+    hold = env.base_env.hold_steps
+    assert (rec["first_in"][success] >= 1).all() and (rec["first_in"][success] <= rec["steps"][success] - hold + 1).all()
+    assert ((rec["start_dist"] > 0.3) & (rec["start_dist"] < 3.2)).all(), rec["start_dist"]

@@ -16,7 +16,10 @@ For the timed-out trials it also counts which error was beyond its success bound
 (|dx| >= 0.05, |dy| >= 0.03 m, |dyaw| >= 0.10, |dpitch| >= 0.15 rad by default; several may be)
 and gives the percentiles of the signed errors (a bias to one side shows there), and for all
 trials the share of steps with the object in view and the closest weighted position error
-reached.
+reached. A third table splits all trials by the end effector's start distance to its target
+(planar, after the first step): success, "reached", how many of those first entered the bounds
+too late to hold them before the timeout ("late": after step ``max_steps - hold_steps + 1``),
+and the median step of the first entry.
 """
 
 from __future__ import annotations
@@ -85,18 +88,24 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
     rec = {"outcome": torch.zeros(n, dtype=torch.long, device=dev),
            "final_err": torch.zeros(n, 4, device=dev), "final_signed": torch.zeros(n, 4, device=dev),
            "in_view": torch.zeros(n, device=dev),
-           "steps": torch.zeros(n, device=dev), "min_e_pos": torch.full((n,), float("inf"), device=dev)}
+           "steps": torch.zeros(n, device=dev), "min_e_pos": torch.full((n,), float("inf"), device=dev),
+           "start_dist": torch.zeros(n, device=dev), "first_in": torch.zeros(n, device=dev)}
     reached = torch.zeros(n, dtype=torch.bool, device=dev)
     geom = base.cfg.geometry
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     td = env.reset()
     try:
-        for _ in range(base.max_steps + 1):
+        for t in range(base.max_steps + 1):
             with set_exploration_type(mode):
                 td = policy(td)
             step, td = env.step_and_maybe_reset(td)
             live = ~finished
+            if t == 0:
+                rec["start_dist"] = state["err"]["dp"][:, :2].norm(dim=-1)
             rec["steps"] += live.float()
+            # the step (1-based) of the first entry into the success bounds; 0: none
+            rec["first_in"] = torch.where(live & state["success"] & (rec["first_in"] == 0), rec["steps"],
+                                          rec["first_in"])
             rec["in_view"] += (live & state["visible"]).float()
             rec["min_e_pos"] = torch.where(live, torch.minimum(rec["min_e_pos"], state["e_pos"]), rec["min_e_pos"])
             reached |= live & state["success"]
@@ -113,6 +122,7 @@ def trial_outcomes(env, policy, objects_per_world: torch.Tensor, deterministic: 
     finally:
         base._state, base._after_physics_eager = orig_state, orig_after
     rec["finished"] = finished
+    rec["last_entry"] = base.max_steps - base.hold_steps + 1  # a later first entry cannot hold in time
     return rec
 
 
@@ -138,6 +148,41 @@ def summarize_outcomes(rec: dict, objects_per_world: torch.Tensor, names, succes
             "median_min_e_pos": float(rec["min_e_pos"].cpu()[m].median()),
         }
     return out
+
+
+#: start-distance bins (m) of the timing table: [0, 1), [1, 1.5), ..., [2.5, inf)
+DIST_EDGES = (1.0, 1.5, 2.0, 2.5)
+
+
+def timing_by_distance(rec: dict, edges=DIST_EDGES) -> list[dict]:
+    """All trials by their start distance (bins between ``edges``): trials, % success, %
+    "reached", % of all trials that first entered the bounds after ``last_entry`` without
+    success ("late"), median step of the first entry over the trials that entered."""
+    d, o, first = rec["start_dist"].cpu().double(), rec["outcome"].cpu(), rec["first_in"].cpu()
+    bins = torch.bucketize(d, torch.tensor(edges, dtype=torch.float64), right=True)
+    lows = (0.0, *edges)
+    rows = []
+    for i, lo in enumerate(lows):
+        m = bins == i
+        k = int(m.sum())
+        entered = first[m][first[m] > 0]
+        late = (o[m] != 0) & (first[m] > rec["last_entry"])
+        rows.append({"from_m": lo, "to_m": edges[i] if i < len(edges) else float("inf"), "trials": k,
+                     "success": 100.0 * float((o[m] == 0).double().mean()) if k else 0.0,
+                     "reached": 100.0 * float((o[m] == 2).double().mean()) if k else 0.0,
+                     "late": 100.0 * float(late.double().mean()) if k else 0.0,
+                     "median_first_entry": float(entered.double().quantile(0.5)) if len(entered) else None})
+    return rows
+
+
+def format_timing(rows: list[dict], last_entry: int) -> str:
+    lines = [f"| start distance (m) | trials | success | reached | late (first entry after step {last_entry}) "
+             "| median first entry (step) |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        span = f"{r['from_m']:.1f}-{r['to_m']:.1f}" if r["to_m"] != float("inf") else f">= {r['from_m']:.1f}"
+        first = "-" if r["median_first_entry"] is None else f"{r['median_first_entry']:.0f}"
+        lines.append(f"| {span} | {r['trials']} | {r['success']:.0f} | {r['reached']:.0f} | {r['late']:.0f} | {first} |")
+    return "\n".join(lines)
 
 
 def _percentiles(x: torch.Tensor) -> dict:
@@ -208,9 +253,14 @@ def main(argv=None) -> int:
     print("\nsigned final errors of the timed-out trials (m, rad; target frame: x along the approach, "
           "y left, yaw counter-clockwise, pitch nose down)\n")
     print(format_signed(summary))
+    timing = timing_by_distance(rec)
+    print(f"\nall trials by the end effector's planar start distance to its target (% of the bin's trials; "
+          f"{env.base_env.max_steps} steps, a {env.base_env.hold_steps}-step hold)\n")
+    print(format_timing(timing, rec["last_entry"]))
     if args.json:
         Path(args.json).write_text(json.dumps({"checkpoint": str(ckpt), "perception": cfg.perception.mode,
-                                               "trials": ecfg.trials, "objects": summary}, indent=2))
+                                               "trials": ecfg.trials, "objects": summary,
+                                               "by_start_distance": timing}, indent=2))
     return 0
 
 
