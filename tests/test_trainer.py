@@ -178,6 +178,21 @@ def test_bad_algo_values_fail_naming_their_key(key, value, message):
         from_dict(PPOConfig, {key: value}, "algo")
 
 
+def test_train_checks_the_minibatch_size_before_building_the_env(tmp_path, monkeypatch):
+    """10 worlds x 8 steps = 80 samples do not split into minibatches of 48: one ConfigError that
+    names the key and the nearest size that does (40), before the env is built."""
+    from hydra import compose, initialize_config_dir
+
+    import siglona.rl.trainer as trainer_mod
+
+    monkeypatch.setattr(trainer_mod, "make_env", lambda *a, **k: pytest.fail("the env was built"))
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=["+experiment=siglona", "device=cpu", "env.num_envs=10",
+                                           "algo.minibatch_size=48"])
+    with pytest.raises(ConfigError, match=r"algo\.minibatch_size=48 .* 10 x 8 = 80 .*algo\.minibatch_size=40"):
+        trainer_mod.train(cfg, tmp_path / "run")
+
+
 @pytest.mark.parametrize("override, message", [
     ("env.num_envs=abc", "env.num_envs must be a positive integer, got 'abc'"),
     ("+env.num_env=2", r"unknown key\(s\) env.num_env"),

@@ -21,7 +21,7 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from siglona.config import CompiledOrEager
+from siglona.config import CompiledOrEager, ConfigError
 from siglona.speed import EAGER, SpeedPlan
 
 
@@ -104,6 +104,34 @@ def gae_recursion(gamma: float, lmbda: float, value: torch.Tensor, next_value: t
     return torch.stack(steps[::-1], dim=-2)
 
 
+def minibatch_rows(cfg: PPOConfig, num_envs: int, world_size: int = 1, recurrent: bool = False) -> tuple[int, int]:
+    """(rows of one batch, rows of one minibatch) on each of ``world_size`` processes: samples, or
+    whole env sequences of ``steps_per_env`` samples for a recurrent policy. ``minibatch_size``
+    counts the samples of one gradient step over all processes, each process taking an equal
+    share; a batch smaller than its share is one minibatch. A share that does not split the batch
+    evenly is a ConfigError naming the key: the sampler would drop the rest in every epoch."""
+    mb, steps = cfg.minibatch_size, cfg.steps_per_env
+    frames = num_envs * steps
+    unit = steps if recurrent else 1
+    size = frames // unit
+    where = (f"algo.minibatch_size={mb} over {world_size} process(es), each with a batch of env.num_envs x "
+             f"algo.steps_per_env = {num_envs} x {steps} = {frames} samples")
+    if mb >= world_size * frames:
+        return size, size
+    if mb % world_size:
+        raise ConfigError(f"{where}: it must be a multiple of the number of processes")
+    share = mb // world_size
+    if share % unit:
+        raise ConfigError(f"{where}: a recurrent policy trains on whole env sequences, so each "
+                          f"process's share ({share}) must be a multiple of algo.steps_per_env")
+    rows = share // unit
+    if size % rows:
+        fit = next(r for r in range(rows, 0, -1) if size % r == 0) * unit * world_size
+        raise ConfigError(f"{where}: each process's share ({share} samples) must divide its batch; "
+                          f"the nearest smaller size that does is algo.minibatch_size={fit}")
+    return size, rows
+
+
 class PPO:
     """PPO's update of a policy from batches ``[num_envs, steps_per_env]`` of a batched env.
 
@@ -171,7 +199,7 @@ class PPO:
         self._amp = speed.bf16
         self._compiled_ok = False  # set once the first compiled minibatch ran
         # Rollouts are [num_envs, T]; recurrent policies train on whole per-env sequences.
-        size, self.minibatch = self._minibatch_shape(cfg)
+        size, self.minibatch = minibatch_rows(cfg, self.num_envs, self.world_size, self.recurrent)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(size, device=self.device),
             sampler=SamplerWithoutReplacement(drop_last=True),
@@ -186,32 +214,6 @@ class PPO:
             # Same initial weights everywhere: rank 0's.
             for t in list(self.loss.parameters()) + [b for b in self.loss.buffers()]:
                 dist.broadcast(t.data, src=0)
-
-    def _minibatch_shape(self, cfg: PPOConfig) -> tuple[int, int]:
-        """(rows of one batch, rows of one minibatch) on this process: samples, or whole env
-        sequences of ``steps_per_env`` samples for a recurrent policy. ``minibatch_size`` counts
-        the samples of one gradient step over all processes, each process taking an equal share;
-        a batch smaller than its share is one minibatch. A share that does not split the batch
-        evenly is an error: the sampler would drop the rest of the batch in every epoch."""
-        mb, world, steps = cfg.minibatch_size, self.world_size, cfg.steps_per_env
-        where = (f"algo.minibatch_size={mb} over {world} process(es), each with a batch of env.num_envs x "
-                 f"algo.steps_per_env = {self.num_envs} x {steps} = {self.frames_per_batch} samples")
-        unit = steps if self.recurrent else 1
-        size = self.frames_per_batch // unit
-        if mb >= world * self.frames_per_batch:
-            return size, size
-        if mb % world:
-            raise ValueError(f"{where}: it must be a multiple of the number of processes")
-        share = mb // world
-        if share % unit:
-            raise ValueError(f"{where}: a recurrent policy trains on whole env sequences, so each "
-                             f"process's share ({share}) must be a multiple of algo.steps_per_env")
-        rows = share // unit
-        if size % rows:
-            fit = next(r for r in range(rows, 0, -1) if size % r == 0) * unit * world
-            raise ValueError(f"{where}: each process's share ({share} samples) must divide its batch; "
-                             f"the nearest smaller size that does is algo.minibatch_size={fit}")
-        return size, rows
 
     def _check_speed(self, speed: SpeedPlan, cuda: bool) -> None:
         """The errors of the plan's update parts for this policy and device (resolve_speed gives

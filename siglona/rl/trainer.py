@@ -26,7 +26,7 @@ from torchrl.envs.utils import ExplorationType
 from siglona.checkpoint import check_policy_checkpoint, load_checkpoint, save_checkpoint, stored_config
 from siglona.config import ConfigError, flatten, from_dict, to_container
 from siglona.envs.pipeline import make_env
-from siglona.rl.ppo import PPO, PPOConfig
+from siglona.rl.ppo import PPO, PPOConfig, minibatch_rows
 from siglona.runtime import apply_matmul_precision, git_commit, resolve_device
 from siglona.speed import EAGER, SpeedPlan, plan_for, without_speed_keys
 
@@ -376,6 +376,8 @@ def train(cfg, run_dir: str | Path):
     seed = int(cfg.seed) + 1000 * rank  # ranks explore differently
     torch.manual_seed(seed)
     algo = from_dict(PPOConfig, cfg.algo, "algo")
+    # the minibatches against the batch, before the env is built (minutes on a GPU)
+    minibatch_rows(algo, int(cfg.env.num_envs), world, recurrent=(cfg.get("policy") or {}).get("encoder") == "gru")
     lcfg = from_dict(LoggerConfig, cfg.logger, "logger")
     resolved = OmegaConf.to_container(cfg, resolve=True)
     resolved["commit"] = git_commit()
