@@ -514,6 +514,17 @@ def test_bf16_update_matches_float32():
     assert cos > 0.99, cos
 
 
+def _small_rollout(encoder: str, n: int, steps: int):
+    """A small policy of ``encoder`` (seed 0) and its rollout of ``steps`` steps in ``n`` toy worlds."""
+    from test_modules import _env_for, _policy
+
+    torch.manual_seed(0)
+    parts = _policy(encoder, n=n, **({"gru": {"hidden_size": 16}} if encoder == "gru" else {}))
+    with torch.no_grad():
+        batch = _env_for(parts, n).rollout(steps, parts.rollout_policy, break_when_any_done=False)
+    return parts, batch
+
+
 def test_gae_recursion_matches_a_float64_reference():
     """gae_recursion against the textbook backward recursion in float64 NumPy, with episode ends
     (terminated: no bootstrap) and time-outs (done, not terminated: bootstrap) inside the rows."""
@@ -548,14 +559,8 @@ def test_advantages_equal_torchrls_gae_module(encoder):
     from torchrl.objectives.value import GAE
 
     from siglona.hostsync import HostReads
-    from test_modules import _env_for, _policy
 
-    torch.manual_seed(0)
-    extra = {"gru": {"hidden_size": 16}} if encoder == "gru" else {}
-    parts = _policy(encoder, n=8, **extra)
-    env = _env_for(parts, 8)
-    with torch.no_grad():
-        batch = env.rollout(12, parts.rollout_policy, break_when_any_done=False)
+    parts, batch = _small_rollout(encoder, 8, 12)
     assert batch["next", "done"].any() and not batch["next", "done"].all()
     term = batch["next", "terminated"].clone()
     term[:, ::3] = False  # some episode ends become time-outs (done, not terminated): bootstrapped
@@ -618,14 +623,7 @@ def test_minibatch_size_sets_the_gradient_steps_of_an_update(encoder):
     samples takes 128 / 32 = 4 steps an epoch of 32 samples each (a recurrent policy: 4 minibatches
     of 32 / 8 = 4 whole sequences), a batch below the size is one minibatch, and a size that does
     not split the batch is one error that names the key and the nearest size that does."""
-    from test_modules import _env_for, _policy
-
-    torch.manual_seed(0)
-    extra = {"gru": {"hidden_size": 16}} if encoder == "gru" else {}
-    parts = _policy(encoder, n=16, **extra)
-    env = _env_for(parts, 16)
-    with torch.no_grad():
-        batch = env.rollout(8, parts.rollout_policy, break_when_any_done=False)
+    parts, batch = _small_rollout(encoder, 16, 8)
     for size, steps, shape in ((32, 4, [4, 8] if encoder == "gru" else [32]),
                                (8192, 1, [16, 8] if encoder == "gru" else [128])):
         ppo = PPO(parts, PPOConfig(steps_per_env=8, minibatch_size=size, epochs=2), 16, "cpu")
