@@ -2,7 +2,7 @@
 
 With the collection graphed (:mod:`siglona.rl.graphed`), the update is most of a SigLoMa
 iteration on a GPU, and dispatched eagerly it waits on the host: the GPU idles most of an update
-of 5 epochs x 4 minibatches while Python dispatches it. Every minibatch is a sample from the replay buffer, the compiled loss and
+of 5 epochs x 16 minibatches (16384 worlds) while Python dispatches it. Every minibatch is a sample from the replay buffer, the compiled loss and
 its backward, the gradient clip, Adam's step and a few reductions for the logs, each dispatched
 from Python. ``UpdateGraph`` records all epochs and minibatches of one update as one CUDA graph
 once (GAE included) and from then on runs each update as one replay:
