@@ -139,10 +139,14 @@ def resolve_speed(speed: str, device, recurrent: bool = False, world_size: int =
     return plan
 
 
+def recurrent_policy(cfg) -> bool:
+    """Whether a run config's policy is recurrent (the Enc-GRU encoder)."""
+    return (cfg.get("policy") or {}).get("encoder", "tcn") == "gru"
+
+
 def plan_for(cfg, device, world_size: int = 1, quiet: bool = False) -> SpeedPlan:
     """:func:`resolve_speed` for a run config: its ``speed`` and its policy's encoder."""
-    encoder = (cfg.get("policy") or {}).get("encoder", "tcn")
-    return resolve_speed(str(cfg.get("speed", "auto")), device, recurrent=encoder == "gru",
+    return resolve_speed(str(cfg.get("speed", "auto")), device, recurrent=recurrent_policy(cfg),
                          world_size=world_size, quiet=quiet)
 
 

@@ -28,7 +28,7 @@ from siglona.config import ConfigError, flatten, from_dict, to_container
 from siglona.envs.pipeline import make_env
 from siglona.rl.ppo import PPO, PPOConfig, minibatch_rows
 from siglona.runtime import apply_matmul_precision, git_commit, resolve_device
-from siglona.speed import EAGER, SpeedPlan, plan_for, without_speed_keys
+from siglona.speed import EAGER, SpeedPlan, plan_for, recurrent_policy, without_speed_keys
 
 
 class Trainer:
@@ -377,7 +377,7 @@ def train(cfg, run_dir: str | Path):
     torch.manual_seed(seed)
     algo = from_dict(PPOConfig, cfg.algo, "algo")
     # the minibatches against the batch, before the env is built (minutes on a GPU)
-    minibatch_rows(algo, int(cfg.env.num_envs), world, recurrent=(cfg.get("policy") or {}).get("encoder") == "gru")
+    minibatch_rows(algo, int(cfg.env.num_envs), world, recurrent=recurrent_policy(cfg))
     lcfg = from_dict(LoggerConfig, cfg.logger, "logger")
     resolved = OmegaConf.to_container(cfg, resolve=True)
     resolved["commit"] = git_commit()
