@@ -17,6 +17,7 @@ eval:
   controller: null    # low-level controller (null: the one each checkpoint was trained with)
   parallel_runs: true # the runs side by side in one env (runs x objects x trials worlds); false: one after another
   average_checkpoints: true # rows of one run at several checkpoints: also a row of their mean (± std across the checkpoints)
+  average_seeds: true  # runs of one run name with several seeds: also a row across the seeds (mean ± std across seeds)
   progress_every: 50  # steps between progress lines on stdout (step/total, trials ended, seconds)
   controller_format: checkpoint  # torchscript: let eval.controller be a TorchScript module (runs its code; never taken from a checkpoint)
 

@@ -111,6 +111,37 @@ def test_average_of_checkpoints_of_one_run():
         assert avg["run A"][o]["checkpoints"] == 3 and len(avg["run A"][o]["runs"]) == 9
 
 
+def test_average_across_seeds_of_one_method(tmp_path):
+    # Method A: seed 0 at two checkpoints, seeds 1 and 2 at one each; method B: one seed. A gets a
+    # row whose value per object is the mean over the seeds of each seed's checkpoint mean, ± the
+    # population std across the seeds (float64 NumPy from the raw trials); B gets none. The
+    # written table has that row, named for the seeds, and says what it is.
+    from siglona.eval.table1 import EvalConfig, average_seeds, write_results
+
+    rng = np.random.default_rng(5)
+    ps = {"a0": 0.2, "a0b": 0.6, "a1": 0.9, "a2": 0.4, "b0": 0.5}
+    draws = {n: {"a": rng.random((3, 4)) < p, "b": rng.random((3, 4)) < 1 - p} for n, p in ps.items()}
+    rows = {n: summarize(d) for n, d in draws.items()}
+    groups = {"A (seed 0)": ["a0", "a0b"], "A (seed 1)": ["a1"], "A (seed 2)": ["a2"], "B (seed 0)": ["b0"]}
+    methods = {"A (seed 0)": "A", "A (seed 1)": "A", "A (seed 2)": "A", "B (seed 0)": "B"}
+    avg = average_seeds(rows, groups, methods)
+    assert set(avg) == {"A"}
+    for o in ("a", "b"):
+        rate = {n: 100.0 * draws[n][o].astype(np.float64).mean() for n in draws}
+        per_seed = np.array([(rate["a0"] + rate["a0b"]) / 2, rate["a1"], rate["a2"]])
+        assert avg["A"][o]["mean"] == pytest.approx(per_seed.mean(), abs=1e-12)
+        assert avg["A"][o]["std"] == pytest.approx(per_seed.std(), abs=1e-12)
+        assert avg["A"][o]["seeds"] == 3 and len(avg["A"][o]["runs"]) == 12
+    table, out = write_results(tmp_path, rows, groups, ["a", "b"], EvalConfig(checkpoints=list(rows)), "sim50",
+                               "cpu", list(rows), complete=True, methods=methods)
+    assert "A, mean of 3 seeds" in out and "A (seed 0), mean of 2 checkpoints" in out and "B, mean of 1 seeds" not in out
+    assert out["A, mean of 3 seeds"]["a"]["mean"] == pytest.approx(avg["A"]["a"]["mean"])
+    assert "| A, mean of 3 seeds |" in table and "± the std across the seeds" in table
+    _, out = write_results(tmp_path, rows, groups, ["a", "b"], EvalConfig(checkpoints=list(rows), average_seeds=False),
+                           "sim50", "cpu", list(rows), complete=True, methods=methods)
+    assert not any("seeds" in n for n in out)
+
+
 def test_table_printer_fixture():
     rows = {"siglona (seed 0)": {o: {"mean": 90.0 + i, "std": 1.5} for i, o in enumerate(TABLE1_OBJECTS)}}
     table = format_table(rows, TABLE1_OBJECTS, PAPER_TABLE1)

@@ -96,6 +96,10 @@ class EvalConfig:
     # One checkpoint's success can swing by tens of points between kept iterations at small
     # budgets, so that row is the one to compare between runs.
     average_checkpoints: bool = True
+    # Rows of one method (run name) trained with two or more seeds also get a row across the seeds:
+    # per object, the mean of the seeds' values (each seed's checkpoint mean where it has several)
+    # and the population std across the seeds: a method's mean ± std over its seeds.
+    average_seeds: bool = True
     # Steps between progress lines (step / total, trials ended, elapsed seconds), printed and
     # flushed so that they show in a log file too; each reads the count of ended trials (one
     # host sync), which is also when a rollout whose trials all ended stops.
@@ -175,6 +179,30 @@ def average_checkpoints(rows: dict[str, dict[str, dict]], groups: dict[str, list
         out[group] = {o: {"mean": float(m.mean()), "std": float(m.std()),
                           "runs": [r for n in names for r in rows[n][o]["runs"]], "checkpoints": len(names)}
                       for o, m in means.items()}
+    return out
+
+
+def average_seeds(rows: dict[str, dict[str, dict]], groups: dict[str, list[str]],
+                  methods: dict[str, str]) -> dict[str, dict]:
+    """One row per method of two or more seeds. ``groups`` maps a seed's group (``"<run name>
+    (seed <s>)"``) to its rows, ``methods`` maps that group to its run name. Per object: each
+    seed's value is the mean of its rows' means (its checkpoints), then the mean and population
+    std of those values across the seeds; ``seeds`` counts them and ``runs`` pools the trial runs."""
+    by_method: dict[str, list[str]] = {}
+    for group in groups:
+        by_method.setdefault(methods[group], []).append(group)
+    out = {}
+    for method, seed_groups in by_method.items():
+        if len(seed_groups) < 2:
+            continue
+        names = [n for g in seed_groups for n in groups[g]]
+        objects = [o for o in rows[names[0]] if all(o in rows[n] for n in names)]
+        row = {}
+        for o in objects:
+            per_seed = np.array([np.mean([rows[n][o]["mean"] for n in groups[g]]) for g in seed_groups], dtype=float)
+            row[o] = {"mean": float(per_seed.mean()), "std": float(per_seed.std()), "seeds": len(seed_groups),
+                      "runs": [r for n in names for r in rows[n][o]["runs"]]}
+        out[method] = row
     return out
 
 
@@ -297,20 +325,29 @@ def _write_atomic(path: Path, text: str):
 
 
 def write_results(run_dir: Path, rows: dict, groups: dict, objects: list, ecfg: EvalConfig, perception: str,
-                  device: str, done: list, complete: bool, average: bool = True) -> tuple[str, dict]:
+                  device: str, done: list, complete: bool, average: bool = True,
+                  methods: dict | None = None) -> tuple[str, dict]:
     """Write ``table.md``, ``results.json`` and ``table.png`` of the rows evaluated so far (the
     checkpoints of ``done``; ``complete`` once all are), with the rows of their means where
-    ``average``; returns ``(table, rows with those means)``. Each file is
-    replaced whole (written beside, then renamed), so a crash leaves the last complete one."""
+    ``average`` (checkpoints of one seed) and ``ecfg.average_seeds`` (seeds of one method, named
+    by ``methods``: seed group -> run name); returns ``(table, rows with those means)``. Each
+    file is replaced whole (written beside, then renamed), so a crash leaves the last complete one."""
+    single = dict(rows)
     rows = dict(rows)
-    averaged = average_checkpoints(rows, groups) if average else {}
+    averaged = average_checkpoints(single, groups) if average else {}
     for run, row in averaged.items():
         rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
+    across = average_seeds(single, groups, methods) if methods and ecfg.average_seeds else {}
+    for method, row in across.items():
+        rows[f"{method}, mean of {next(iter(row.values()))['seeds']} seeds"] = row
     paper = dict(PAPER_TABLE1) if objects == list(TABLE1_OBJECTS) else None
     table = format_table(rows, objects, paper)
     if averaged:
         table += ("\n\nRows \"mean of N checkpoints\": per object the mean of those checkpoints' means, "
                   "± the std across them (not across runs).")
+    if across:
+        table += ("\n\nRows \"mean of N seeds\": per object the mean over the seeds of each seed's value "
+                  "(its checkpoints' mean where it has several), ± the std across the seeds.")
     if not complete:
         table += f"\n\nPartial: {len(done)} of {len(ecfg.checkpoints)} checkpoints evaluated."
     _write_atomic(run_dir / "table.md", table + "\n")
@@ -360,6 +397,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     per_world = trial_layout(n_obj, ecfg.trials, side)
     rows: dict[str, dict] = {}
     groups: dict[str, list[str]] = {}  # run name and seed -> its rows
+    methods: dict[str, str] = {}  # run name and seed -> run name
     done: list = []
     start = time.perf_counter()
     n_ckpt = len(checkpoints)
@@ -388,7 +426,9 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
             print(f"{tag} failed; the rows of the {len(done)} checkpoint(s) before it are in {run_dir}",
                   file=sys.stderr, flush=True)
             raise
-        run = f"{train_cfg.get('run_name', Path(ckpt).parent.name)} (seed {train_cfg.get('seed', '?')})"
+        method = str(train_cfg.get('run_name', Path(ckpt).parent.name))
+        run = f"{method} (seed {train_cfg.get('seed', '?')})"
+        methods[run] = method
         name = f"{run} it{state['iteration']}" if "iteration" in state else run
         if name in rows:
             name = f"{name} [{ckpt}]"
@@ -397,7 +437,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
         done.append(ckpt)
         del env, state
         table, out = write_results(run_dir, rows, groups, objects, ecfg, cfg.perception.mode, device, done,
-                                   complete=k == n_ckpt, average=ecfg.average_checkpoints)
+                                   complete=k == n_ckpt, average=ecfg.average_checkpoints, methods=methods)
         mean = np.mean([rows[name][o]["mean"] for o in objects])
         print(f"{tag} done: {name}, mean success {mean:.1f} %, {time.perf_counter() - start:.0f} s; "
               f"rows in {run_dir / 'results.json'}", flush=True)
