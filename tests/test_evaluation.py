@@ -1,5 +1,7 @@
 """Table-1 bookkeeping on a scripted env with known success, and the table printer."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -140,6 +142,37 @@ def test_average_across_seeds_of_one_method(tmp_path):
     _, out = write_results(tmp_path, rows, groups, ["a", "b"], EvalConfig(checkpoints=list(rows), average_seeds=False),
                            "sim50", "cpu", list(rows), complete=True, methods=methods)
     assert not any("seeds" in n for n in out)
+
+
+def test_method_labels_keep_checkpoints_that_trained_differently_apart():
+    # Two seeds and a resumed process of one experiment (seed, resume, deadline, commit and logging
+    # differ) are one method; a variant with speed=eager and a new minibatch size is named with
+    # exactly those settings, and the others of its run name with theirs; another experiment
+    # keeps its name. A config without a run name falls back to its folder's name.
+    from siglona.eval.table1 import method_labels
+
+    base = {"run_name": "siglona", "seed": 0, "speed": "auto", "commit": "a", "resume": None,
+            "algo": {"lr": 3e-4, "minibatch_size": 8192, "deadline": 1}, "logger": {"project": "p"}}
+
+    def cfg(**changes):
+        c = json.loads(json.dumps(base))
+        for key, value in changes.items():
+            *head, last = key.split("__")
+            d = c
+            for h in head:
+                d = d[h]
+            d[last] = value
+        return c
+
+    same = [cfg(), cfg(seed=1, commit="b"), cfg(resume="x.pt", algo__deadline=2, logger__project="q")]
+    assert method_labels(same, ["d0", "d1", "d2"]) == ["siglona"] * 3
+    mixed = same + [cfg(speed="eager", algo__minibatch_size=32768), cfg(run_name="no_hint", seed=2)]
+    got = method_labels(mixed, ["d0", "d1", "d2", "d3", "d4"])
+    assert got[:3] == ["siglona [algo.minibatch_size=8192, speed=auto]"] * 3
+    assert got[3] == "siglona [algo.minibatch_size=32768, speed=eager]" and got[4] == "no_hint"
+    nameless = cfg()
+    del nameless["run_name"]
+    assert method_labels([nameless], ["run_dir"]) == ["run_dir"]
 
 
 def test_table_printer_fixture():

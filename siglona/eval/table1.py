@@ -182,6 +182,34 @@ def average_checkpoints(rows: dict[str, dict[str, dict]], groups: dict[str, list
     return out
 
 
+# Stored config keys that differ between the checkpoints of one training run or between its seeds
+# without making it another method: bookkeeping, where it ran, and the seed itself.
+RUN_KEYS = ("seed", "resume", "commit", "world_size", "device", "algo.max_iterations", "algo.max_minutes",
+            "algo.deadline", "algo.save_every", "algo.keep_every", "algo.log_every", "algo.print_every")
+RUN_PREFIXES = ("logger.", "hydra.", "eval.")
+
+
+def method_labels(configs: list[dict], fallback: list[str]) -> list[str]:
+    """The method of each checkpoint, from its stored training config: its ``run_name`` (else
+    ``fallback``), and where checkpoints of one run name were trained with other settings, those
+    settings, ``"siglona [speed=eager]"``: rows of checkpoints that trained differently are never
+    averaged together. Keys of :data:`RUN_KEYS` and :data:`RUN_PREFIXES` do not count."""
+    from siglona.config import flatten
+
+    names = [str(c.get("run_name") or f) for c, f in zip(configs, fallback)]
+    flat = [{k: v for k, v in flatten(c).items() if k not in RUN_KEYS and not k.startswith(RUN_PREFIXES)}
+            for c in configs]
+    labels = list(names)
+    for name in set(names):
+        idx = [i for i, n in enumerate(names) if n == name]
+        keys = sorted({k for i in idx for k in flat[i]})
+        differ = [k for k in keys if len({json.dumps(flat[i].get(k), sort_keys=True) for i in idx}) > 1]
+        if differ:
+            for i in idx:
+                labels[i] = f"{name} [" + ", ".join(f"{k}={flat[i].get(k)}" for k in differ) + "]"
+    return labels
+
+
 def average_seeds(rows: dict[str, dict[str, dict]], groups: dict[str, list[str]],
                   methods: dict[str, str]) -> dict[str, dict]:
     """One row per method of two or more seeds. ``groups`` maps a seed's group (``"<run name>
@@ -383,8 +411,9 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
     if not ecfg.checkpoints:
         raise ValueError("eval.checkpoints is empty: pass eval.checkpoints=[path/to/checkpoint.pt,...]")
     checkpoints = [resolve_checkpoint(c) for c in ecfg.checkpoints]  # every missing file before any work
-    for ckpt in checkpoints:  # and every file that is no SigLoMa checkpoint
-        check_checkpoint(ckpt, ecfg.controller)
+    # and every file that is no SigLoMa checkpoint; the stored configs name each checkpoint's method
+    labels = method_labels([check_checkpoint(ckpt, ecfg.controller) for ckpt in checkpoints],
+                           [Path(ckpt).parent.name for ckpt in checkpoints])
     if ecfg.wandb_table and "wandb" in cfg.logger.writers:
         from siglona.rl.loggers import wandb_mode
 
@@ -426,7 +455,7 @@ def evaluate(cfg, run_dir: str | Path) -> dict:
             print(f"{tag} failed; the rows of the {len(done)} checkpoint(s) before it are in {run_dir}",
                   file=sys.stderr, flush=True)
             raise
-        method = str(train_cfg.get('run_name', Path(ckpt).parent.name))
+        method = labels[k - 1]
         run = f"{method} (seed {train_cfg.get('seed', '?')})"
         methods[run] = method
         name = f"{run} it{state['iteration']}" if "iteration" in state else run
