@@ -213,24 +213,18 @@ def method_labels(configs: list[dict], fallback: list[str]) -> list[str]:
 def average_seeds(rows: dict[str, dict[str, dict]], groups: dict[str, list[str]],
                   methods: dict[str, str]) -> dict[str, dict]:
     """One row per method of two or more seeds. ``groups`` maps a seed's group (``"<run name>
-    (seed <s>)"``) to its rows, ``methods`` maps that group to its run name. Per object: each
-    seed's value is the mean of its rows' means (its checkpoints), then the mean and population
-    std of those values across the seeds; ``seeds`` counts them and ``runs`` pools the trial runs."""
+    (seed <s>)"``) to its rows, ``methods`` maps that group to its run name. Each seed's value is
+    its checkpoints' mean (:func:`average_checkpoints`, or its one row), and the seeds' values are
+    averaged the same way; ``seeds`` counts them."""
+    per_seed = average_checkpoints(rows, groups)
+    seed_rows = {g: per_seed.get(g, rows[names[0]]) for g, names in groups.items()}
     by_method: dict[str, list[str]] = {}
     for group in groups:
         by_method.setdefault(methods[group], []).append(group)
-    out = {}
-    for method, seed_groups in by_method.items():
-        if len(seed_groups) < 2:
-            continue
-        names = [n for g in seed_groups for n in groups[g]]
-        objects = [o for o in rows[names[0]] if all(o in rows[n] for n in names)]
-        row = {}
-        for o in objects:
-            per_seed = np.array([np.mean([rows[n][o]["mean"] for n in groups[g]]) for g in seed_groups], dtype=float)
-            row[o] = {"mean": float(per_seed.mean()), "std": float(per_seed.std()), "seeds": len(seed_groups),
-                      "runs": [r for n in names for r in rows[n][o]["runs"]]}
-        out[method] = row
+    out = average_checkpoints(seed_rows, by_method)
+    for row in out.values():
+        for cell in row.values():
+            cell["seeds"] = cell.pop("checkpoints")
     return out
 
 
@@ -360,12 +354,11 @@ def write_results(run_dir: Path, rows: dict, groups: dict, objects: list, ecfg: 
     ``average`` (checkpoints of one seed) and ``ecfg.average_seeds`` (seeds of one method, named
     by ``methods``: seed group -> run name); returns ``(table, rows with those means)``. Each
     file is replaced whole (written beside, then renamed), so a crash leaves the last complete one."""
-    single = dict(rows)
+    averaged = average_checkpoints(rows, groups) if average else {}
+    across = average_seeds(rows, groups, methods) if methods and ecfg.average_seeds else {}
     rows = dict(rows)
-    averaged = average_checkpoints(single, groups) if average else {}
     for run, row in averaged.items():
         rows[f"{run}, mean of {len(groups[run])} checkpoints"] = row
-    across = average_seeds(single, groups, methods) if methods and ecfg.average_seeds else {}
     for method, row in across.items():
         rows[f"{method}, mean of {next(iter(row.values()))['seeds']} seeds"] = row
     paper = dict(PAPER_TABLE1) if objects == list(TABLE1_OBJECTS) else None
