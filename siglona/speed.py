@@ -21,6 +21,7 @@ first call) falls back to its eager form with one warning that names it.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -103,9 +104,15 @@ _said: set[str] = set()
 
 
 def _say_once(message: str) -> None:
-    if message not in _said:
-        _said.add(message)
-        warnings.warn(message, stacklevel=3)
+    """Warn once a process, at the first caller outside this module (``resolve_speed`` is reached
+    directly or through ``plan_for``), so that the warning names the code that asked for the plan."""
+    if message in _said:
+        return
+    _said.add(message)
+    frame, level = sys._getframe(0), 1
+    while frame is not None and frame.f_code.co_filename == __file__:
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, stacklevel=level)
 
 
 def resolve_speed(speed: str, device, recurrent: bool = False, world_size: int = 1,

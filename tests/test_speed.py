@@ -49,6 +49,16 @@ def test_auto_on_the_cpu_is_the_eager_plan_said_once(said):
     assert "speed=auto on cpu" in message and "running eagerly" in message
 
 
+def test_a_fallback_warning_names_the_caller_outside_the_speed_module(said):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=["+experiment=enc_gru"])
+    plan_for(cfg, "cuda")  # through plan_for: two frames of siglona/speed.py above the caller
+    resolve_speed("auto", "cpu")  # directly: one frame
+    warned = [w for w in said if issubclass(w.category, UserWarning)]
+    assert len(warned) == 2
+    assert [w.filename for w in warned] == [__file__, __file__]
+
+
 def test_auto_with_a_recurrent_policy_leaves_graphs_bf16_and_the_compiled_loss_off(said):
     plan = resolve_speed("auto", "cuda", recurrent=True)
     assert plan == RECURRENT_ON_CUDA
