@@ -1,5 +1,6 @@
-"""The tools: siglona.eval.failure_modes (how table 1's trials end), benchmarks/op_counts.py's counter and the
-kernels of benchmarks/perception_kernels.py at other thread counts."""
+"""The tools: siglona.eval.failure_modes (how table 1's trials end), benchmarks/op_counts.py's counter,
+benchmarks/bf16_update.py's gradient comparison and the kernels of benchmarks/perception_kernels.py at
+other thread counts."""
 
 import importlib.util
 from pathlib import Path
@@ -159,3 +160,34 @@ def test_failure_outcomes_agree_with_table1_trials():
     hold = env.base_env.hold_steps
     assert (rec["first_in"][success] >= 1).all() and (rec["first_in"][success] <= rec["steps"][success] - hold + 1).all()
     assert ((rec["start_dist"] > 0.3) & (rec["start_dist"] < 3.2)).all(), rec["start_dist"]
+
+
+def test_bf16_update_compares_float32_and_bf16_gradients_of_one_minibatch():
+    import torch
+
+    bu = _load("bf16_update", ROOT / "benchmarks" / "bf16_update.py")
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=50), rng.normal(size=50)
+    cos, err = bu._cos_err(torch.tensor(a), torch.tensor(b))
+    assert cos == pytest.approx(a @ b / np.linalg.norm(a) / np.linalg.norm(b), rel=1e-12)
+    assert err == pytest.approx(np.linalg.norm(b - a) / np.linalg.norm(a), rel=1e-12)
+
+    # --float32 <part>: the part computes in float32 inside the bf16 autocast region
+    lin, x = torch.nn.Linear(64, 8), torch.randn(32, 64)
+    ref = lin(x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        plain = lin(x)
+    assert plain.dtype == torch.bfloat16 and not torch.equal(plain.float(), ref)
+    bu._float32_inside(lin)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inside = lin(x)
+    assert inside.dtype == torch.float32 and torch.equal(inside, ref)
+
+    # both passes of a minibatch share parameters and dropout masks: their gradients nearly agree,
+    # while two minibatches' do not have to; the last row sums the minibatches
+    rows = bu.measure(None, envs=4, minibatches=2, device="cpu", steps=40, float32="encoder")
+    assert [r["minibatch"] for r in rows] == [0, 1, "mean"]
+    for r in rows:
+        assert 0.95 < r["actor"][0] <= 1.0 + 1e-9 and r["actor"][1] < 0.3
+        assert 0.95 < r["critic"][0] <= 1.0 + 1e-9
+    assert len(rows[0]["log_std_grad_f32"]) == 4 and rows[1]["actor_vs_previous_f32"] is not None
