@@ -11,7 +11,6 @@ same parameters and the same dropout masks. It prints, per minibatch:
   draw of 8192 samples moves the update by anyway;
 * the gradient of the actor's state-independent log-std (one number per action), whose
   systematic shift would change how fast exploration shrinks;
-* the loss terms in float32 and bf16;
 
 and the same cosine and error for the gradients summed over all the minibatches, where the
 sampling noise of each averages down and a bias of bf16 (a rounding that pushes one way) stays.
@@ -20,8 +19,9 @@ sampling noise of each averages down and a bias of bf16 (a rounding that pushes 
         [--device cpu|cuda] [--float32 none|encoder|actor_head] [--set key=value ...]
 
 ``--float32`` runs one part of the networks in float32 inside the bf16 pass, to find which part
-the error comes from. The checkpoint defaults to the shipped SigLoMa policy; ``--set`` takes config overrides for the
-env and policy it is rebuilt with (``+experiment=siglona`` first). A CPU runs bf16 autocast with
+the error comes from. ``--json`` keeps every row, with the loss terms of both passes. The
+checkpoint defaults to the shipped SigLoMa policy; ``--set`` takes config overrides for the env
+and policy it is rebuilt with (``+experiment=siglona`` first). A CPU runs bf16 autocast with
 its own kernels; both devices round the products' inputs to bf16 and accumulate in float32.
 """
 
@@ -34,16 +34,6 @@ import warnings
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _compose(overrides):
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose("config", overrides=overrides)
-
 
 def _cos_err(ref: torch.Tensor, other: torch.Tensor) -> tuple[float, float]:
     cos = torch.nn.functional.cosine_similarity(ref, other, dim=0)
@@ -71,6 +61,7 @@ def measure(checkpoint: str | None, envs: int, minibatches: int, device: str, ov
     and the critic, their TCNs; ``actor_head``: the actor's MLP), to find where the error arises."""
     if float32 not in PARTS:
         raise ValueError(f"float32 must be one of {PARTS}, got {float32!r}")
+    from siglona.bench import _compose
     from siglona.checkpoint import load_checkpoint
     from siglona.config import from_dict, to_container
     from siglona.envs.pipeline import make_env
@@ -121,8 +112,8 @@ def measure(checkpoint: str | None, envs: int, minibatches: int, device: str, ov
             algo._amp = bf16
             out = algo._backward(algo.loss, mb)
             grads[bf16] = [p.grad.detach().clone() if p.grad is not None else torch.zeros_like(p) for p in params]
-            losses[bf16] = {key: float(out[key].detach().float().mean()) for key in ("loss_objective", "loss_critic", "loss_entropy")
-                            if key in out.keys()}
+            losses[bf16] = {key: float(out[key].detach().float().mean())
+                            for key in ("loss_objective", "loss_critic", "loss_entropy") if key in out.keys()}
         f32 = torch.cat([g.flatten() for g in grads[False]]).double()
         b16 = torch.cat([g.flatten() for g in grads[True]]).double()
         rows.append({
@@ -137,7 +128,7 @@ def measure(checkpoint: str | None, envs: int, minibatches: int, device: str, ov
         sums = (f32, b16) if k == 0 else (sums[0] + f32, sums[1] + b16)
     # over all minibatches together: sampling noise averages down by sqrt(minibatches), a bias of
     # bf16 (a rounding that always pushes one way) does not
-    rows.append({"minibatch": "mean", "samples": size, "actor": _cos_err(sums[0][actor], sums[1][actor]),
+    rows.append({"minibatch": "all", "samples": size, "actor": _cos_err(sums[0][actor], sums[1][actor]),
                  "critic": _cos_err(sums[0][~actor], sums[1][~actor]), "actor_vs_previous_f32": None})
     return rows
 
@@ -147,20 +138,21 @@ def _table(rows: list[dict], device: str) -> str:
              "| minibatch | actor cos | actor rel. err | critic cos | critic rel. err | actor cos to previous f32 |",
              "|---|---|---|---|---|---|"]
     for r in rows:
-        if r["minibatch"] == "mean":
+        if r["minibatch"] == "all":
             lines.append(f"| all, summed | {r['actor'][0]:.4f} | {r['actor'][1]:.3f} | {r['critic'][0]:.4f} | "
                          f"{r['critic'][1]:.3f} | |")
             continue
         prev = "-" if r["actor_vs_previous_f32"] is None else f"{r['actor_vs_previous_f32']:.3f}"
         lines.append(f"| {r['minibatch']} | {r['actor'][0]:.4f} | {r['actor'][1]:.3f} | {r['critic'][0]:.4f} | "
                      f"{r['critic'][1]:.3f} | {prev} |")
-    per = [r for r in rows if r["minibatch"] != "mean"]
+    per = [r for r in rows if r["minibatch"] != "all"]
     shift = [[b - f for f, b in zip(r["log_std_grad_f32"], r["log_std_grad_bf16"])] for r in per]
     scale = [[abs(f) for f in r["log_std_grad_f32"]] for r in per]
     dims = len(shift[0])
     lines += ["", "| log-std gradient, action | mean bf16 - f32 | mean abs(f32) |", "|---|---|---|"]
     for d in range(dims):
-        lines.append(f"| {d} | {statistics.mean(s[d] for s in shift):+.2e} | {statistics.mean(s[d] for s in scale):.2e} |")
+        mean_shift, mean_abs = statistics.mean(s[d] for s in shift), statistics.mean(s[d] for s in scale)
+        lines.append(f"| {d} | {mean_shift:+.2e} | {mean_abs:.2e} |")
     across = [r["actor_vs_previous_f32"] for r in rows if r["actor_vs_previous_f32"] is not None]
     lines.append("")
     lines.append(f"median actor cosine, bf16 to f32: {statistics.median(r['actor'][0] for r in per):.4f}; "
@@ -170,7 +162,8 @@ def _table(rows: list[dict], device: str) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=None, help="a training checkpoint or shipped policy (default: the shipped one)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="a training checkpoint or shipped policy (default: the shipped one)")
     ap.add_argument("--envs", type=int, default=512, help="worlds of the rollout that gives the batch")
     ap.add_argument("--minibatches", type=int, default=6)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

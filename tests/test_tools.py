@@ -186,7 +186,7 @@ def test_bf16_update_compares_float32_and_bf16_gradients_of_one_minibatch():
     # both passes of a minibatch share parameters and dropout masks: their gradients nearly agree,
     # while two minibatches' do not have to; the last row sums the minibatches
     rows = bu.measure(None, envs=4, minibatches=2, device="cpu", steps=40, float32="encoder")
-    assert [r["minibatch"] for r in rows] == [0, 1, "mean"]
+    assert [r["minibatch"] for r in rows] == [0, 1, "all"]
     for r in rows:
         assert 0.95 < r["actor"][0] <= 1.0 + 1e-9 and r["actor"][1] < 0.3
         assert 0.95 < r["critic"][0] <= 1.0 + 1e-9
