@@ -8,6 +8,7 @@ from torchrl.envs.utils import check_env_specs
 
 from siglona.envs.go2 import PROPRIO_FRAME
 from siglona.envs.locomotion import REWARD_TERMS, LocomotionConfig, LocomotionEnv
+from siglona.envs.sim import SimConfig
 
 pytestmark = pytest.mark.needs_go2
 
@@ -116,3 +117,25 @@ def test_pop_stats_zeroes_the_counters_in_place(env):
     assert all(float(v.abs().sum()) == 0.0 for v in env._stats.values())
     env._record(torch.tensor([True] + [False] * (n - 1)))
     assert env.pop_stats()["episodes"] == 1
+
+
+def test_physics_overflow_rate_counts_the_world_steps_that_dropped_rows(env):
+    """With room for one constraint row the Go2 dropped onto the floor gets no contact force and
+    sinks into it: every step whose physics asked for more rows (MuJoCo Warp's own row count of
+    the step's last physics step) counts as an overflow. With the default room (96 rows) none."""
+    import warp as wp
+
+    tight = LocomotionEnv(LocomotionConfig(num_envs=4, device="cpu", sim=SimConfig(njmax=1)), seed=0)
+    tight.robot.sim.m.opt.warn_overflow = 0
+    rows = wp.to_torch(tight.robot.sim.d.nefc)
+    asked = 0
+    for e in (tight, env):
+        td = e.reset()
+        e.pop_stats()
+        for _ in range(12):  # from the reset's height to the floor, and into it
+            td = e.step(td.set("action", torch.zeros(4, 12)))["next"]
+            if e is tight:
+                asked += int((rows > 1).sum())
+    assert asked >= 12  # the feet reached the floor in most worlds
+    assert tight.pop_stats()["physics_overflow_rate"] == pytest.approx(asked / 48)
+    assert env.pop_stats()["physics_overflow_rate"] == 0.0

@@ -88,6 +88,31 @@ def test_masked_reset_and_divergence(sim):
     assert sim.qpos[1, 0] == 5.0 and not sim.diverged().any()
 
 
+def test_overflow_flags_the_worlds_whose_constraint_rows_exceed_njmax(converged_model):
+    """MuJoCo's C engine gives the constraint rows of a control step of the Go2 standing on the
+    floor; a sim with room for fewer flags every world, one with room for them all flags none,
+    and each read clears the flags."""
+    m = converged_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    for _ in range(200):  # from the keyframe's pose onto the floor
+        mujoco.mj_step(m, d)
+    qpos, qvel, ctrl = (torch.tensor(np.array(x), dtype=torch.float32).expand(2, -1) for x in (d.qpos, d.qvel, d.ctrl))
+    rows = []
+    for _ in range(4):
+        mujoco.mj_step(m, d)
+        rows.append(d.nefc)
+    assert min(rows) > 4, rows  # the feet touch the floor: there are rows to drop
+    for njmax, expected in ((min(rows) - 1, True), (max(rows), False)):
+        sim = WarpSim(m, SimConfig(nworld=2, device="cpu", decimation=4, njmax=njmax))
+        sim.m.opt.warn_overflow = 0  # the flags are set all the same; the test needs no print
+        sim.reset(torch.ones(2, dtype=torch.bool), qpos, qvel, ctrl)
+        sim.overflowed()
+        sim.step()
+        assert sim.overflowed().tolist() == [expected, expected], (njmax, rows)
+        assert not sim.overflowed().any()
+
+
 def test_per_world_friction_matches_mujoco_c(converged_model):
     """World 1 gets another friction; each world must match a C model with that friction."""
     m = converged_model

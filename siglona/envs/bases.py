@@ -111,6 +111,10 @@ class ControlledGo2:
     def fell(self) -> torch.Tensor:
         return self.fell_and_diverged()[0]
 
+    def overflowed(self) -> torch.Tensor:
+        """Worlds whose physics dropped contacts or constraint rows since the last call."""
+        return self.go2.sim.overflowed()
+
     def fell_and_diverged(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Worlds that fell (base contact, tilted, or a diverged physics state) and, of them, those
         whose physics diverged (bool [num_envs] each)."""
@@ -185,3 +189,6 @@ class IdealTracker:
     def fell_and_diverged(self) -> tuple[torch.Tensor, torch.Tensor]:
         fell = self.fell()
         return fell, torch.zeros_like(fell)  # no physics to diverge
+
+    def overflowed(self) -> torch.Tensor:
+        return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)  # nor to overflow

@@ -558,6 +558,8 @@ class LocoManipEnv(BatchedEnv):
         self.hold.copy_(torch.where(s["success"], self.hold + 1, torch.zeros_like(self.hold)))
         succeeded = self.hold >= self.hold_steps
         fell, diverged = self.base.fell_and_diverged()
+        self._stats["overflow"] += world_sum(self.base.overflowed().float())
+        self._stats["world_steps"] += self.cfg.num_envs
         if self.cfg.success_end == "terminate":
             terminated = succeeded | fell
         else:
@@ -594,7 +596,9 @@ class LocoManipEnv(BatchedEnv):
         # per task type; "uniform_*": the episodes that began from a uniform start (not fed near
         # the goal, not a replayed failure), the training-time counterpart of table 1's trials
         return {"episodes": z(3), "success": z(3), "failure": z(3), "length": z(()),
-                "terms": z(len(self.term_names)), "uniform_episodes": z(3), "uniform_success": z(3)}
+                "terms": z(len(self.term_names)), "uniform_episodes": z(3), "uniform_success": z(3),
+                # world-steps, and those whose physics dropped contacts or constraint rows
+                "world_steps": z(()), "overflow": z(())}
 
     def _record(self, done, succeeded, failed):
         d = done.float()
@@ -620,6 +624,8 @@ class LocoManipEnv(BatchedEnv):
         total = sum(s["episodes"])
         out = {"episodes": total, "asc/p_near": s["p_near"], "asc/p_fail": s["p_fail"], "asc/rho": s["rho"],
                "asc/running_success": s["running_success"]}
+        if s["world_steps"] > 0:
+            out["physics_overflow_rate"] = s["overflow"] / s["world_steps"]
         if total > 0:  # the means of no episode are left out, not logged as 0
             out["episode_length_s"] = s["length"] / total * self.dt
             out["success_rate"] = sum(s["success"]) / total

@@ -290,6 +290,8 @@ class LocomotionEnv(BatchedEnv):
         self.air_time += self.dt
         v_heading, yaw_rate = r.heading_velocity()
         diverged = r.diverged()
+        self._stats["overflow"] += world_sum(r.sim.overflowed().float())
+        self._stats["world_steps"] += r.num_envs
         fell = contacts["base"] | (r.projected_gravity[:, 2] > cfg.min_gravity_z)
         terminated = fell | diverged
         truncated = (self.step_count >= self.max_steps) & ~terminated
@@ -326,7 +328,9 @@ class LocomotionEnv(BatchedEnv):
         dev = self.device
         return {"episodes": torch.zeros((), device=dev), "length": torch.zeros((), device=dev),
                 "terms": torch.zeros(len(self.term_names), device=dev),
-                "fell": torch.zeros((), device=dev)}
+                "fell": torch.zeros((), device=dev),
+                # world-steps whose physics dropped contacts or constraint rows
+                "overflow": torch.zeros((), device=dev), "world_steps": torch.zeros((), device=dev)}
 
     def _record(self, done: torch.Tensor):
         d = done.float()
@@ -344,6 +348,8 @@ class LocomotionEnv(BatchedEnv):
         n = max(s["episodes"], 1.0)
         out = {"episodes": s["episodes"], "episode_length_s": s["length"] / n * self.dt,
                "fall_rate": s["fell"] / n, "diverged_total": float(self.robot.num_diverged.item())}
+        if s["world_steps"] > 0:
+            out["physics_overflow_rate"] = s["overflow"] / s["world_steps"]
         for name, v in zip(self.term_names, s["terms"]):
             out[f"reward/{name}"] = v / n
         return out

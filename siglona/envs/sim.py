@@ -24,6 +24,11 @@ import mujoco_warp as mjw
 from ..warp_launch import warp_stream as _warp_stream
 from ..warp_launch import wp_device as _wp_device
 
+# MuJoCo Warp's overflow flags that mean a step ran without some of its contacts or constraint
+# rows: its physics is not MuJoCo's. The solver's iteration limits are left out (the menagerie's
+# settings run one iteration by design).
+LOST_ROWS = int(mjw.OverflowType.NEFC | mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE)
+
 # Model fields that domain randomisation writes per world (leading dimension nworld).
 BATCHED_FIELDS = ("geom_friction", "geom_solref", "body_mass", "body_ipos")
 
@@ -133,6 +138,7 @@ class WarpSim:
         self._contact_world = t(d.contact.worldid)
         self._contact_dist = t(d.contact.dist)
         self._nacon = t(d.nacon)
+        self._overflow = t(d.overflow)
         self.model_fields = {f: t(getattr(self.m, f)) for f in BATCHED_FIELDS}
         self.default_model_fields = {k: v.clone() for k, v in self.model_fields.items()}
         # Initial state (keyframe 0) broadcast over worlds, for resets.
@@ -378,6 +384,14 @@ class WarpSim:
         """Worlds whose state is non-finite or exploding (bool [nworld]); computed on device."""
         bad = ~torch.isfinite(self.qpos).all(-1) | ~torch.isfinite(self.qvel).all(-1)
         return bad | (self.qvel.abs() > self.cfg.max_qvel).any(-1)
+
+    def overflowed(self) -> torch.Tensor:
+        """Worlds whose physics dropped constraint rows or contacts (``njmax`` or ``nconmax`` too
+        small for the state) since the last call (bool [nworld]); computed on device. Reading
+        clears MuJoCo Warp's per-world overflow flags, so each call covers the steps in between."""
+        bad = (self._overflow & LOST_ROWS) != 0
+        self._overflow.zero_()
+        return bad
 
     def geom_contacts(self, geom_ids: torch.Tensor) -> torch.Tensor:
         """Per-world contact flags for the given geoms (bool [nworld, len(geom_ids)]): the active
