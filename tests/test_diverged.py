@@ -9,8 +9,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.needs_go2
-def test_a_diverged_world_falls_with_zero_reward():
+def _env(*extra):
+    """The SigLoMa task on 4 worlds of the simulated Go2, eager."""
     from hydra import compose, initialize_config_dir
 
     from siglona.envs.pipeline import make_siglona_env
@@ -19,8 +19,13 @@ def test_a_diverged_world_falls_with_zero_reward():
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("config", overrides=["+experiment=siglona", "device=cpu", "env.num_envs=4",
                                            "task.stagger_start=false", "task.objects.mix=procedural",
-                                           "task.objects.variants=1"])
-    env = make_siglona_env(cfg, "cpu", speed=EAGER)
+                                           "task.objects.variants=1", *extra])
+    return make_siglona_env(cfg, "cpu", speed=EAGER)
+
+
+@pytest.mark.needs_go2
+def test_a_diverged_world_falls_with_zero_reward():
+    env = _env()
     td = env.reset()
     sim = env.base_env.base.go2.sim
     max_qvel = sim.cfg.max_qvel
@@ -41,16 +46,8 @@ def test_the_task_logs_the_share_of_world_steps_whose_physics_overflowed():
     """With room for one constraint row every step whose physics asked for more (MuJoCo Warp's
     own row count of the step's last physics step) is an overflow in the task's statistics."""
     import warp as wp
-    from hydra import compose, initialize_config_dir
 
-    from siglona.envs.pipeline import make_siglona_env
-    from siglona.speed import EAGER
-
-    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=["+experiment=siglona", "device=cpu", "env.num_envs=4",
-                                           "task.stagger_start=false", "task.objects.mix=procedural",
-                                           "task.objects.variants=1", "env.sim.njmax=1"])
-    env = make_siglona_env(cfg, "cpu", speed=EAGER)
+    env = _env("env.sim.njmax=1")
     sim = env.base_env.base.go2.sim
     sim.m.opt.warn_overflow = 0
     rows = wp.to_torch(sim.d.nefc)

@@ -128,14 +128,17 @@ def test_physics_overflow_rate_counts_the_world_steps_that_dropped_rows(env):
     tight = LocomotionEnv(LocomotionConfig(num_envs=4, device="cpu", sim=SimConfig(njmax=1)), seed=0)
     tight.robot.sim.m.opt.warn_overflow = 0
     rows = wp.to_torch(tight.robot.sim.d.nefc)
-    asked = 0
-    for e in (tight, env):
+
+    def run(e, steps=12):  # from the reset's height to the floor, and into it
         td = e.reset()
         e.pop_stats()
-        for _ in range(12):  # from the reset's height to the floor, and into it
+        asked = 0
+        for _ in range(steps):
             td = e.step(td.set("action", torch.zeros(4, 12)))["next"]
-            if e is tight:
-                asked += int((rows > 1).sum())
+            asked += int((rows > 1).sum())  # the tight sim's rows asked for
+        return asked, e.pop_stats()["physics_overflow_rate"]
+
+    asked, rate = run(tight)
     assert asked >= 12  # the feet reached the floor in most worlds
-    assert tight.pop_stats()["physics_overflow_rate"] == pytest.approx(asked / 48)
-    assert env.pop_stats()["physics_overflow_rate"] == 0.0
+    assert rate == pytest.approx(asked / 48)
+    assert run(env)[1] == 0.0
